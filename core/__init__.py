@@ -1,0 +1,1 @@
+"""vertip.core"""
