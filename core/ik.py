@@ -1,0 +1,228 @@
+"""Verticalised-tip inverse kinematics (Section III-C), exact and vectorised.
+
+Strategy (24)-(25): theta_1 = ... = theta (all segments equal), phi_{k+1} = phi_k + pi (wrapped;
+the paper's phi_2 = phi_1 - sgn(phi_1) pi, with sgn(0) taken as +1, which the literal formula
+gets wrong at phi_1 = 0). Then R_tip = I exactly and, for any segment lengths (two segments),
+the tip sits at radius  rho(theta) = L (1 - cos theta)/theta  and height  z_p(theta) = L sin theta/theta
+above the proximal base, with L = L1 + L2. rho is strictly increasing on [0, theta_max] for
+theta_max < 2.33 rad, so a target's theta follows from one monotone 1-D equation solved by
+Newton (concave from the left: it never overshoots), phi_1 = atan2(y, x), and the slide makes up
+the height: h = z - rcm_to_base - z_p(theta)  (eq. 26).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import RobotGeometry
+from .errors import InvalidInputError, UnreachableError
+from .kinematics import d_versine_over, sin_over, versine_over
+
+NEWTON_STEPS = 7
+
+
+def _require_vertical_geometry(geometry: RobotGeometry) -> None:
+    if geometry.n_segments != 2:
+        raise InvalidInputError(f"the verticalised-tip strategy needs 2 segments, geometry has {geometry.n_segments}")
+    if geometry.theta_max_rad >= 2.3:
+        raise InvalidInputError("theta_max_rad must be < 2.3 rad for a monotone verticalised workspace")
+
+
+def wrap_angle(a):
+    """Wrap to (-pi, pi]."""
+    a = np.asarray(a, dtype=float)
+    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
+    return np.where(w == -np.pi, np.pi, w)
+
+
+def vertical_psi(theta, phi1) -> np.ndarray:
+    """psi = (theta, phi1, theta, phi1 + pi) for the two-segment verticalised strategy."""
+    theta, phi1 = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi1, float))
+    return np.stack([theta, wrap_angle(phi1), theta, wrap_angle(phi1 + np.pi)], axis=-1)
+
+
+def theta_from_radius(geometry: RobotGeometry, rho_mm) -> np.ndarray:
+    """Solve L (1 - cos theta)/theta = rho for theta in [0, theta_max] (rho already in range)."""
+    total = geometry.total_length_mm
+    c = np.asarray(rho_mm, dtype=float) / total
+    theta = 2.0 * c + (2.0 / 3.0) * c**3  # inverse of the series theta/2 - theta^3/24, from below
+    theta = np.minimum(theta, geometry.theta_max_rad)
+    for _ in range(NEWTON_STEPS):
+        theta = theta - (versine_over(theta) - c) / d_versine_over(theta)
+    return np.clip(theta, 0.0, geometry.theta_max_rad)
+
+
+@dataclass(frozen=True)
+class PlaneReach:
+    """Reachable annulus of the verticalised tip on the plane z = z_mm (RCM frame)."""
+
+    z_mm: float
+    theta_min_rad: float
+    theta_max_rad: float
+    rho_min_mm: float
+    rho_max_mm: float
+
+    @property
+    def empty(self) -> bool:
+        return not self.theta_max_rad >= self.theta_min_rad
+
+
+def _theta_for_height(geometry: RobotGeometry, zp_mm: float) -> float:
+    """theta in [0, theta_max] with L sin(theta)/theta = zp (sin(x)/x decreasing)."""
+    total = geometry.total_length_mm
+    target = zp_mm / total
+    if target >= 1.0:
+        return 0.0
+    if target <= float(sin_over(geometry.theta_max_rad)):
+        return geometry.theta_max_rad
+    lo, hi = 0.0, geometry.theta_max_rad
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if float(sin_over(mid)) > target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def plane_reach_mm(geometry: RobotGeometry, z_mm: float) -> PlaneReach:
+    """Reachable radii on a work plane: theta such that h = z - rcm - L sinc(theta) is in travel."""
+    _require_vertical_geometry(geometry)
+    z = float(z_mm)
+    if not math.isfinite(z):
+        raise InvalidInputError(f"z_mm must be finite, got {z_mm!r}")
+    total = geometry.total_length_mm
+    zp_max = z - geometry.rcm_to_base_mm - geometry.slide_min_mm  # need L sinc(theta) <= this
+    zp_min = z - geometry.rcm_to_base_mm - geometry.slide_max_mm  # and >= this
+    sinc_lo = float(sin_over(geometry.theta_max_rad)) * total
+    if zp_max < sinc_lo or zp_min > total:
+        return PlaneReach(z, math.nan, math.nan, math.nan, math.nan)
+    t_lo = _theta_for_height(geometry, zp_max) if zp_max < total else 0.0
+    t_hi = _theta_for_height(geometry, zp_min) if zp_min > sinc_lo else geometry.theta_max_rad
+    rho = lambda t: float(versine_over(t)) * total
+    return PlaneReach(z, t_lo, t_hi, rho(t_lo), rho(t_hi))
+
+
+@dataclass(frozen=True)
+class IKResult:
+    """Verticalised IK of (..., 3) targets. ``tip_mm`` is the (possibly projected) tip reached."""
+
+    psi_rad: np.ndarray  # (..., 4)
+    h_mm: np.ndarray  # (...,)
+    tip_mm: np.ndarray  # (..., 3) RCM frame, exactly reachable
+    reachable: np.ndarray  # (...,) bool: target reached without projection
+    projection_mm: np.ndarray  # (...,) distance from target to tip_mm (0 where reachable)
+
+    def report(self) -> dict:
+        idx = np.flatnonzero(~np.asarray(self.reachable).ravel())
+        return {
+            "n_points": int(np.asarray(self.reachable).size),
+            "n_unreachable": int(idx.size),
+            "unreachable_indices": idx[:50].tolist(),
+            "max_projection_mm": float(np.max(self.projection_mm)) if np.size(self.projection_mm) else 0.0,
+        }
+
+
+def _check_points(points_mm) -> np.ndarray:
+    p = np.asarray(points_mm, dtype=float)
+    if p.shape[-1:] != (3,):
+        raise InvalidInputError(f"target points must have shape (..., 3) (x, y, z mm), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        bad = np.argwhere(~np.isfinite(p).all(axis=-1))
+        raise InvalidInputError(f"target points contain NaN/inf at index {bad[:5].tolist()}")
+    return p
+
+
+def _project(geometry: RobotGeometry, rho: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Nearest reachable (rho, z) by theta: 2-level grid search over theta (vectorised).
+    For each theta the reachable heights form a segment [z0 + hmin, z0 + hmax]."""
+    total = geometry.total_length_mm
+    lo = np.zeros_like(rho)
+    hi = np.full_like(rho, geometry.theta_max_rad)
+    for _ in range(3):
+        grid = lo[..., None] + (hi - lo)[..., None] * np.linspace(0.0, 1.0, 257)
+        r = total * versine_over(grid)
+        zb = geometry.rcm_to_base_mm + total * sin_over(grid)
+        zc = np.clip(z[..., None], zb + geometry.slide_min_mm, zb + geometry.slide_max_mm)
+        d = (r - rho[..., None]) ** 2 + (zc - z[..., None]) ** 2
+        i = np.argmin(d, axis=-1)
+        step = (hi - lo) / 256
+        best = np.take_along_axis(grid, i[..., None], -1)[..., 0]
+        lo = np.clip(best - step, 0.0, geometry.theta_max_rad)
+        hi = np.clip(best + step, 0.0, geometry.theta_max_rad)
+    return 0.5 * (lo + hi)
+
+
+def ik_vertical(geometry: RobotGeometry, points_mm, *, project: bool = True) -> IKResult:
+    """Exact verticalised IK for targets (..., 3) in the RCM frame.
+
+    Unreachable targets are projected to the nearest reachable tip and flagged (``reachable``
+    False, ``projection_mm`` > 0) when ``project``; otherwise UnreachableError names them.
+    """
+    _require_vertical_geometry(geometry)
+    p = _check_points(points_mm)
+    total = geometry.total_length_mm
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    rho = np.hypot(x, y)
+    phi1 = np.arctan2(y, x)
+    rho_max = total * float(versine_over(geometry.theta_max_rad))
+    theta = theta_from_radius(geometry, np.minimum(rho, rho_max))
+    h = z - geometry.rcm_to_base_mm - total * sin_over(theta)
+    tol = 1e-9
+    ok = (rho <= rho_max + tol) & (h >= geometry.slide_min_mm - tol) & (h <= geometry.slide_max_mm + tol)
+    if not np.all(ok):
+        if not project:
+            bad = np.argwhere(~ok)
+            raise UnreachableError(
+                f"{bad.shape[0]} target(s) outside the verticalised workspace, first at index "
+                f"{bad[0].tolist()}: {p[tuple(bad[0])].tolist()}")
+        theta = np.where(ok, theta, _project(geometry, rho, z))
+        h = np.where(ok, h, np.clip(z - geometry.rcm_to_base_mm - total * sin_over(theta),
+                                    geometry.slide_min_mm, geometry.slide_max_mm))
+    h = np.clip(h, geometry.slide_min_mm, geometry.slide_max_mm)
+    r_reached = total * versine_over(theta)
+    tip = np.stack([r_reached * np.cos(phi1), r_reached * np.sin(phi1),
+                    geometry.rcm_to_base_mm + h + total * sin_over(theta)], axis=-1)
+    proj = np.where(ok, 0.0, np.linalg.norm(tip - p, axis=-1))
+    return IKResult(psi_rad=vertical_psi(theta, phi1), h_mm=h, tip_mm=tip, reachable=ok, projection_mm=proj)
+
+
+class PointIK:
+    """Scalar fast path of :func:`ik_vertical` for one reachable target per call (plain math)."""
+
+    def __init__(self, geometry: RobotGeometry):
+        _require_vertical_geometry(geometry)
+        self._g = geometry
+        self._total = geometry.total_length_mm
+        self._rho_max = self._total * float(versine_over(geometry.theta_max_rad))
+
+    def solve(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, float, float, float, float]:
+        """Returns (theta1, phi1, theta2, phi2, h). Falls back to the vector path if unreachable."""
+        rho = math.hypot(x_mm, y_mm)
+        if not (rho <= self._rho_max) or not math.isfinite(z_mm):
+            r = ik_vertical(self._g, [x_mm, y_mm, z_mm])
+            return (*map(float, r.psi_rad), float(r.h_mm))
+        c = rho / self._total
+        t = min(2.0 * c + (2.0 / 3.0) * c**3, self._g.theta_max_rad)
+        for _ in range(NEWTON_STEPS):
+            if t < 1e-4:
+                f = t / 2 - t**3 / 24
+                df = 0.5 - t * t / 8
+            else:
+                s, co = math.sin(t), math.cos(t)
+                f = (1.0 - co) / t
+                df = s / t - f / t
+            t -= (f - c) / df
+        t = min(max(t, 0.0), self._g.theta_max_rad)
+        zp = self._total * (math.sin(t) / t if t > 1e-8 else 1.0 - t * t / 6)
+        h = z_mm - self._g.rcm_to_base_mm - zp
+        if not (self._g.slide_min_mm - 1e-9 <= h <= self._g.slide_max_mm + 1e-9):
+            r = ik_vertical(self._g, [x_mm, y_mm, z_mm])
+            return (*map(float, r.psi_rad), float(r.h_mm))
+        phi1 = math.atan2(y_mm, x_mm)
+        phi2 = phi1 + math.pi if phi1 <= 0 else phi1 - math.pi
+        if phi2 == -math.pi:
+            phi2 = math.pi
+        return (t, phi1, t, phi2, h)
