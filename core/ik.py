@@ -11,6 +11,7 @@ the height: h = z - rcm_to_base - z_p(theta)  (eq. 26).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ from .config import RobotGeometry
 from .errors import InvalidInputError, UnreachableError
 from .kinematics import d_versine_over, sin_over, versine_over
 
-NEWTON_STEPS = 7
+NEWTON_STEPS = 1  # after the polynomial seed
 
 
 def _require_vertical_geometry(geometry: RobotGeometry) -> None:
@@ -43,14 +44,35 @@ def vertical_psi(theta, phi1) -> np.ndarray:
     return np.stack([theta, wrap_angle(phi1), theta, wrap_angle(phi1 + np.pi)], axis=-1)
 
 
+@functools.lru_cache(maxsize=8)
+def _seed_coefficients(theta_max_rad: float) -> np.ndarray:
+    """Least-squares polynomial q(c^2) with theta ~= c * q(c^2) for c = (1 - cos theta)/theta on
+    [0, theta_max] (max error ~1e-7 rad at degree 12): a trig-free seed for one Newton step."""
+    th = np.linspace(1e-6, theta_max_rad, 4001)
+    c = 2.0 * np.sin(0.5 * th) ** 2 / th
+    return np.polynomial.polynomial.polyfit(c * c, th / c, 12)
+
+
 def theta_from_radius(geometry: RobotGeometry, rho_mm) -> np.ndarray:
-    """Solve L (1 - cos theta)/theta = rho for theta in [0, theta_max] (rho already in range)."""
-    total = geometry.total_length_mm
-    c = np.asarray(rho_mm, dtype=float) / total
-    theta = 2.0 * c + (2.0 / 3.0) * c**3  # inverse of the series theta/2 - theta^3/24, from below
-    theta = np.minimum(theta, geometry.theta_max_rad)
+    """Solve L (1 - cos theta)/theta = rho for theta in [0, theta_max] (rho already in range).
+
+    A polynomial seed (error ~1e-7 rad) refined by Newton on the half-angle form
+    2 sin^2(t/2)/t (no cancellation near 0); Newton is quadratic, so after NEWTON_STEPS the
+    residual is at machine precision. Trig calls dominate the cost, hence the seed.
+    """
+    c = np.asarray(rho_mm, dtype=float) / geometry.total_length_mm
+    coef = _seed_coefficients(geometry.theta_max_rad)
+    u = c * c
+    acc = np.full_like(u, coef[-1])
+    for a in coef[-2::-1]:
+        acc = acc * u + a
+    theta = c * acc
     for _ in range(NEWTON_STEPS):
-        theta = theta - (versine_over(theta) - c) / d_versine_over(theta)
+        t = np.maximum(theta, 1e-150)
+        sh = np.sin(0.5 * t)
+        ch = np.cos(0.5 * t)
+        f = 2.0 * sh * sh / t
+        theta = theta - (f - c) * t / (2.0 * sh * ch - f)
     return np.clip(theta, 0.0, geometry.theta_max_rad)
 
 
@@ -165,28 +187,40 @@ def ik_vertical(geometry: RobotGeometry, points_mm, *, project: bool = True) -> 
     p = _check_points(points_mm)
     total = geometry.total_length_mm
     x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    rho = np.hypot(x, y)
+    rho = np.sqrt(x * x + y * y)
     phi1 = np.arctan2(y, x)
     rho_max = total * float(versine_over(geometry.theta_max_rad))
     theta = theta_from_radius(geometry, np.minimum(rho, rho_max))
-    h = z - geometry.rcm_to_base_mm - total * sin_over(theta)
+    t = np.maximum(theta, 1e-150)
+    zp = total * np.sin(t) / t
+    h = z - geometry.rcm_to_base_mm - zp
     tol = 1e-9
     ok = (rho <= rho_max + tol) & (h >= geometry.slide_min_mm - tol) & (h <= geometry.slide_max_mm + tol)
-    if not np.all(ok):
+    all_ok = bool(np.all(ok))
+    if not all_ok:
         if not project:
             bad = np.argwhere(~ok)
             raise UnreachableError(
                 f"{bad.shape[0]} target(s) outside the verticalised workspace, first at index "
                 f"{bad[0].tolist()}: {p[tuple(bad[0])].tolist()}")
         theta = np.where(ok, theta, _project(geometry, rho, z))
-        h = np.where(ok, h, np.clip(z - geometry.rcm_to_base_mm - total * sin_over(theta),
-                                    geometry.slide_min_mm, geometry.slide_max_mm))
+        zp = total * sin_over(theta)
+        h = np.where(ok, h, z - geometry.rcm_to_base_mm - zp)
     h = np.clip(h, geometry.slide_min_mm, geometry.slide_max_mm)
-    r_reached = total * versine_over(theta)
-    tip = np.stack([r_reached * np.cos(phi1), r_reached * np.sin(phi1),
-                    geometry.rcm_to_base_mm + h + total * sin_over(theta)], axis=-1)
-    proj = np.where(ok, 0.0, np.linalg.norm(tip - p, axis=-1))
-    return IKResult(psi_rad=vertical_psi(theta, phi1), h_mm=h, tip_mm=tip, reachable=ok, projection_mm=proj)
+    if all_ok:
+        tip = p.copy()
+        proj = np.zeros(rho.shape)
+    else:
+        r_reached = total * versine_over(theta)
+        tip = np.stack([r_reached * np.cos(phi1), r_reached * np.sin(phi1),
+                        geometry.rcm_to_base_mm + h + zp], axis=-1)
+        proj = np.where(ok, 0.0, np.linalg.norm(tip - p, axis=-1))
+    psi = np.empty(theta.shape + (4,))
+    psi[..., 0] = theta
+    psi[..., 1] = phi1
+    psi[..., 2] = theta
+    psi[..., 3] = np.where(phi1 > 0, phi1 - np.pi, phi1 + np.pi)  # phi1 + pi wrapped to (-pi, pi]
+    return IKResult(psi_rad=psi, h_mm=h, tip_mm=tip, reachable=ok, projection_mm=proj)
 
 
 class PointIK:
@@ -197,6 +231,7 @@ class PointIK:
         self._g = geometry
         self._total = geometry.total_length_mm
         self._rho_max = self._total * float(versine_over(geometry.theta_max_rad))
+        self._coef = [float(a) for a in _seed_coefficients(geometry.theta_max_rad)[::-1]]
 
     def solve(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, float, float, float, float]:
         """Returns (theta1, phi1, theta2, phi2, h). Falls back to the vector path if unreachable."""
@@ -205,16 +240,15 @@ class PointIK:
             r = ik_vertical(self._g, [x_mm, y_mm, z_mm])
             return (*map(float, r.psi_rad), float(r.h_mm))
         c = rho / self._total
-        t = min(2.0 * c + (2.0 / 3.0) * c**3, self._g.theta_max_rad)
-        for _ in range(NEWTON_STEPS):
-            if t < 1e-4:
-                f = t / 2 - t**3 / 24
-                df = 0.5 - t * t / 8
-            else:
-                s, co = math.sin(t), math.cos(t)
-                f = (1.0 - co) / t
-                df = s / t - f / t
-            t -= (f - c) / df
+        u = c * c
+        acc = 0.0
+        for a in self._coef:
+            acc = acc * u + a
+        t = c * acc
+        if t > 1e-4:  # one Newton step on the half-angle form (seed error ~1e-7 rad)
+            sh, ch = math.sin(0.5 * t), math.cos(0.5 * t)
+            f = 2.0 * sh * sh / t
+            t -= (f - c) * t / (2.0 * sh * ch - f)
         t = min(max(t, 0.0), self._g.theta_max_rad)
         zp = self._total * (math.sin(t) / t if t > 1e-8 else 1.0 - t * t / 6)
         h = z_mm - self._g.rcm_to_base_mm - zp
