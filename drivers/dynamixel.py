@@ -1,0 +1,508 @@
+"""Cable actuators: six XM430-W350 servos on one Protocol 2.0 bus (dynamixel-sdk).
+
+Life cycle: ``open()`` pings every id, checks model and firmware (one ``HandshakeError``
+lists every missing/wrong servo), leaves torque off and verifies the EEPROM setup (mode 5,
+current limit, return delay) without rewriting it; ``configure()`` is the explicit,
+separate step that writes EEPROM (torque off). ``set_torque(True)`` writes Goal Current
+(the tension cap) and Goal Position = Present Position before enabling torque. Each tick
+is one GroupSyncWrite of goal positions and one GroupSyncRead of 126..146. ``close()``
+broadcasts torque off, then confirms per servo, collects failures and raises them after.
+
+Displacement q (mm, + = released) <-> ticks: ticks = zero + dir * (q - pretension) * 4096 / (2 pi r).
+There is no zero until ``zero_here()``, ``set_zero_ticks()`` or an explicit
+``zeroing.apply_calibration()``: a calibration is never restored silently.
+"""
+from __future__ import annotations
+
+import atexit
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from vertip.core.config import RobotGeometry
+from vertip.core.errors import DeviceError, InvalidInputError, VertipError
+from vertip.drivers.dxl_registers import (
+    BROADCAST_ID, COMM_RESULTS, GOAL_POSITION_MAX, MA_PER_CURRENT_UNIT, MODE_CURRENT_BASED_POSITION,
+    MODEL_XM430_W350, RPM_PER_VELOCITY_UNIT, SIZE, STATE_LENGTH, STATE_START, STATUS_ALERT_BIT,
+    STATUS_ERRORS, HandshakeError, Reg, ServoCommunicationError, ServoDeviceError, ServoHardwareError,
+    SetupError, describe_hardware_error, signed, ticks_per_mm)
+from vertip.drivers.hwconfig import DynamixelConfig
+from vertip.drivers.interfaces import CableReading
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ServoInfo:
+    servo_id: int
+    model_number: int
+    firmware: int
+
+
+@dataclass(frozen=True)
+class RawReading:
+    """One sync read in register units (per channel, channel order = config)."""
+
+    t_s: float
+    position_ticks: np.ndarray  # int64
+    velocity_units: np.ndarray  # 0.229 rpm
+    current_units: np.ndarray  # 2.69 mA, signed as the servo reports it
+    voltage_v: np.ndarray
+    temperature_c: np.ndarray
+    hardware_error: tuple[int, ...]
+
+
+class DynamixelCables:
+    """``CableActuators`` over dynamixel-sdk. Not thread-safe across processes; one lock per bus."""
+
+    def __init__(self, config: DynamixelConfig, geometry: RobotGeometry, *,
+                 clock: Callable[[], float] = time.monotonic, sdk=None) -> None:
+        self.config = config
+        self.n_channels = len(config.cables)
+        self._ids = config.servo_ids
+        self._dir = np.array([c.direction for c in config.cables], dtype=float)
+        self._tpm = np.array([ticks_per_mm(c.spool_radius_mm) for c in config.cables])
+        self._pre = np.array([c.pretension_offset_mm for c in config.cables])
+        self._radius = np.array([c.spool_radius_mm for c in config.cables])
+        travel = geometry.cable_travel_mm if config.travel_mm is None else min(config.travel_mm, geometry.cable_travel_mm)
+        self.travel_mm = float(travel)
+        self._clock = clock
+        self._sdk = sdk
+        self._lock = threading.RLock()
+        self._port = self._ph = None
+        self._handshake_ok = False
+        self._torque_on = False
+        self._broken: Exception | None = None
+        self._zero: np.ndarray | None = None
+        self.servo_info: tuple[ServoInfo, ...] = ()
+        self.setup_problems: tuple[tuple[int, str], ...] = ()
+        self.stats = {"retries": 0, "timeouts": 0, "corrupt": 0, "tx_failures": 0, "ticks": 0}
+
+    # ---- life cycle -------------------------------------------------------------------
+    def __enter__(self) -> "DynamixelCables":
+        self.open()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.close()
+        except VertipError:
+            if exc_type is None:
+                raise
+            log.exception("torque-off during exception handling failed")
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    @property
+    def torque_on(self) -> bool:
+        return self._torque_on
+
+    def open(self, *, check_setup: bool = True) -> None:
+        """Open the port, handshake, torque off, verify setup (raise ``SetupError`` if ``check_setup``)."""
+        with self._lock:
+            if self._port is not None:
+                return
+            sdk = self._sdk
+            if sdk is None:
+                import dynamixel_sdk as sdk  # lazy: optional hardware dependency
+                self._sdk = sdk
+            sdk.port_handler.LATENCY_TIMER = self.config.sdk_latency_timer_ms
+            port = sdk.PortHandler(self.config.port)
+            try:
+                ok = port.openPort() and port.setBaudRate(self.config.baud_bps)
+            except Exception as exc:  # serial.SerialException, OSError
+                raise ServoCommunicationError(f"cannot open servo port {self.config.port}: {exc}") from None
+            if not ok:
+                raise ServoCommunicationError(f"cannot open servo port {self.config.port} at {self.config.baud_bps} bps")
+            self._port, self._ph, self._broken = port, sdk.PacketHandler(2.0), None
+            self._sync_write = sdk.GroupSyncWrite(port, self._ph, Reg.GOAL_POSITION, 4)
+            self._sync_read = sdk.GroupSyncRead(port, self._ph, STATE_START, STATE_LENGTH)
+            for sid in self._ids:
+                self._sync_read.addParam(sid)
+            atexit.register(self._atexit)
+            try:
+                self._handshake()
+                self._all_torque_off(confirm=True)
+                self.setup_problems = self._check_setup()
+            except BaseException:
+                self._close_port()
+                raise
+            if check_setup and self.setup_problems:
+                self._close_port()
+                raise SetupError(self._problem_text("servo setup differs from config (run configure())",
+                                                    self.setup_problems), problems=self.setup_problems)
+
+    def configure(self) -> None:
+        """Write the EEPROM setup (torque off first): mode 5, Current Limit, Return Delay, no reverse."""
+        with self._lock:
+            self._require_handshake()
+            self._all_torque_off(confirm=True)
+            limit = int(round(self.config.current_limit_ma / MA_PER_CURRENT_UNIT))
+            for sid in self._ids:
+                self._write(sid, Reg.OPERATING_MODE, MODE_CURRENT_BASED_POSITION)
+                self._write(sid, Reg.CURRENT_LIMIT, limit)
+                self._write(sid, Reg.RETURN_DELAY_TIME, self.config.return_delay_us // 2)
+                drive = self._read(sid, Reg.DRIVE_MODE)
+                if drive & 0x01:
+                    self._write(sid, Reg.DRIVE_MODE, drive & ~0x01)
+            self.setup_problems = self._check_setup()
+            if self.setup_problems:
+                raise SetupError(self._problem_text("setup still wrong after configure()", self.setup_problems),
+                                 problems=self.setup_problems)
+
+    def close(self) -> None:
+        """Torque off every servo (broadcast, then confirmed one by one), close the port.
+
+        Idempotent. Every servo is tried; failures are raised together afterwards.
+        """
+        with self._lock:
+            if self._port is None:
+                return
+            failures: list[tuple[int, str]] = []
+            try:
+                failures = self._all_torque_off(confirm=True, collect=True)
+            finally:
+                self._close_port()
+            if failures:
+                raise ServoDeviceError(self._problem_text("torque-off not confirmed", failures),
+                                       servo_id=failures[0][0], register=Reg.TORQUE_ENABLE, problems=failures)
+
+    def _atexit(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter is exiting: log, never raise
+            log.exception("torque-off at exit failed")
+
+    def _close_port(self) -> None:
+        port, self._port = self._port, None
+        self._torque_on = self._handshake_ok = False
+        atexit.unregister(self._atexit)
+        if port is not None:
+            try:
+                port.closePort()
+            except Exception:
+                pass
+
+    # ---- torque -------------------------------------------------------------------------
+    def set_torque(self, on: bool) -> None:
+        with self._lock:
+            if not on:
+                failures = self._all_torque_off(confirm=True, collect=True)
+                if failures:
+                    raise ServoDeviceError(self._problem_text("torque-off not confirmed", failures),
+                                           servo_id=failures[0][0], register=Reg.TORQUE_ENABLE, problems=failures)
+                return
+            self._require_handshake()
+            if self.setup_problems:
+                raise SetupError(self._problem_text("refusing torque: setup differs (run configure())",
+                                                    self.setup_problems), problems=self.setup_problems)
+            raw = self.read_raw()  # raises on hardware errors
+            try:
+                for i, sid in enumerate(self._ids):
+                    units = int(round(self.config.cables[i].tension_limit_ma / MA_PER_CURRENT_UNIT))
+                    self._write(sid, Reg.GOAL_CURRENT, units)
+                    pv = int(round(self.config.profile_velocity_rpm / RPM_PER_VELOCITY_UNIT))
+                    self._write(sid, Reg.PROFILE_VELOCITY, pv)
+                    self._write(sid, Reg.GOAL_POSITION, int(raw.position_ticks[i]))  # hold where it is
+                for sid in self._ids:
+                    self._write(sid, Reg.TORQUE_ENABLE, 1)
+            except BaseException:
+                self._all_torque_off(confirm=False, collect=True)
+                raise
+            self._torque_on = True
+
+    def _all_torque_off(self, *, confirm: bool, collect: bool = False) -> list[tuple[int, str]]:
+        failures: list[tuple[int, str]] = []
+        if self._port is None:
+            return failures
+        if self._broken is None:
+            try:  # one broadcast relaxes everyone at once, even a servo that no longer answers
+                self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, Reg.TORQUE_ENABLE, 0)
+            except Exception as exc:
+                self._mark_broken(exc)
+            self._port.is_using = False
+        if confirm:
+            for sid in self._ids:
+                try:
+                    self._write(sid, Reg.TORQUE_ENABLE, 0)
+                except VertipError as exc:
+                    if not collect:
+                        raise
+                    failures.append((sid, str(exc)))
+        self._torque_on = False
+        return failures
+
+    # ---- zero -----------------------------------------------------------------------------
+    @property
+    def zero_ticks(self) -> np.ndarray | None:
+        return None if self._zero is None else self._zero.copy()
+
+    def set_zero_ticks(self, ticks) -> None:
+        z = np.asarray(ticks, dtype=float)
+        if z.shape != (self.n_channels,) or not np.all(np.isfinite(z)) or np.any(np.abs(z) > GOAL_POSITION_MAX):
+            raise InvalidInputError(f"zero ticks must be {self.n_channels} finite values within ±{GOAL_POSITION_MAX}")
+        self._zero = np.round(z).astype(np.int64)
+
+    def zero_here(self) -> np.ndarray:
+        """Declare the present positions to be q = 0 (explicit; bench, tests, manual setups)."""
+        raw = self.read_raw()
+        zero = raw.position_ticks + np.round(self._dir * self._pre * self._tpm).astype(np.int64)
+        self.set_zero_ticks(zero)
+        return self.zero_ticks
+
+    def mm_to_ticks(self, q_mm: np.ndarray) -> np.ndarray:
+        self._require_zero()
+        return self._zero + np.round(self._dir * (q_mm - self._pre) * self._tpm).astype(np.int64)
+
+    def ticks_to_mm(self, ticks: np.ndarray) -> np.ndarray:
+        self._require_zero()
+        return self._dir * (np.asarray(ticks, dtype=float) - self._zero) / self._tpm + self._pre
+
+    # ---- tick I/O -------------------------------------------------------------------------
+    def write_displacements(self, q_mm) -> np.ndarray:
+        """Clamp q to ±travel_mm, send one GroupSyncWrite; return the mm actually sent."""
+        q = np.asarray(q_mm, dtype=float)
+        if q.shape != (self.n_channels,):
+            raise InvalidInputError(f"q_mm must have shape ({self.n_channels},), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise InvalidInputError(f"q_mm must be finite, got {q.tolist()}")
+        with self._lock:
+            ticks = self.mm_to_ticks(np.clip(q, -self.travel_mm, self.travel_mm))
+            self.write_goal_ticks(ticks)
+            return self.ticks_to_mm(ticks)
+
+    def write_goal_ticks(self, ticks) -> np.ndarray:
+        """Raw goal positions (one GroupSyncWrite), clamped to the mode-5 goal range.
+
+        Used by zeroing and tests; ``write_displacements`` is the clamped control path.
+        """
+        t = np.asarray(ticks, dtype=float)
+        if t.shape != (self.n_channels,) or not np.all(np.isfinite(t)):
+            raise InvalidInputError(f"goal ticks must be {self.n_channels} finite values")
+        t = np.clip(np.round(t), -GOAL_POSITION_MAX, GOAL_POSITION_MAX).astype(np.int64)
+        with self._lock:
+            self._require_open()
+            gsw = self._sync_write
+            gsw.clearParam()
+            for sid, v in zip(self._ids, t.tolist()):
+                gsw.addParam(sid, list(int(v & 0xFFFFFFFF).to_bytes(4, "little")))
+            for attempt in range(self.config.retries + 1):
+                result = self._guard(gsw.txPacket, None, Reg.GOAL_POSITION)
+                if result == 0:
+                    return t
+                self.stats["tx_failures"] += 1
+            raise ServoCommunicationError(f"goal sync write failed: {COMM_RESULTS.get(result, result)}",
+                                          register=Reg.GOAL_POSITION, code=result)
+
+    def read_raw(self, *, raise_on_fault: bool = True) -> RawReading:
+        """One GroupSyncRead of 126..146; an alert bit triggers a read of Hardware Error Status."""
+        with self._lock:
+            self._require_open()
+            data, errors = self._sync_read_all()
+            t = self._clock()
+            n = self.n_channels
+            pos, vel, cur = np.zeros(n, np.int64), np.zeros(n), np.zeros(n)
+            volt, temp = np.zeros(n), np.zeros(n)
+            hw = [0] * n
+            for i, sid in enumerate(self._ids):
+                d = bytes(data[sid])
+                cur[i] = signed(int.from_bytes(d[0:2], "little"), 2)
+                vel[i] = signed(int.from_bytes(d[2:6], "little"), 4)
+                pos[i] = signed(int.from_bytes(d[6:10], "little"), 4)
+                volt[i] = int.from_bytes(d[18:20], "little") * 0.1
+                temp[i] = d[20]
+                if errors[sid] & STATUS_ALERT_BIT:
+                    hw[i] = self._read(sid, Reg.HARDWARE_ERROR_STATUS, check_alert=False)
+            self.stats["ticks"] += 1
+            raw = RawReading(t, pos, vel, cur, volt, temp, tuple(hw))
+            if raise_on_fault and any(hw):
+                bad = [(sid, f"hardware error 0x{e:02x} ({describe_hardware_error(e)})")
+                       for sid, e in zip(self._ids, hw) if e]
+                self._torque_on = False  # the servo's Shutdown already dropped torque
+                err = ServoHardwareError(self._problem_text("servo hardware error (reboot to clear)", bad),
+                                         servo_id=bad[0][0], register=Reg.HARDWARE_ERROR_STATUS,
+                                         code=hw[self._ids.index(bad[0][0])], problems=bad)
+                err.reading = raw
+                raise err
+            return raw
+
+    def read(self, *, raise_on_fault: bool = True) -> CableReading:
+        raw = self.read_raw(raise_on_fault=raise_on_fault)
+        rpm = raw.velocity_units * RPM_PER_VELOCITY_UNIT
+        return CableReading(
+            t_s=raw.t_s,
+            position_mm=self.ticks_to_mm(raw.position_ticks),
+            velocity_mm_s=self._dir * rpm / 60.0 * 2.0 * np.pi * self._radius,
+            current_ma=-self._dir * raw.current_units * MA_PER_CURRENT_UNIT,  # + = pulling (tension)
+            temperature_c=raw.temperature_c,
+            hardware_error=raw.hardware_error,
+            torque_on=self._torque_on,
+        )
+
+    def reboot(self, servo_id: int) -> None:
+        """Reboot one servo (clears a latched hardware error; torque comes back off)."""
+        with self._lock:
+            self._require_open()
+            result, err = self._guard(lambda: self._ph.reboot(self._port, servo_id), servo_id, None)
+            if result != 0:
+                raise ServoCommunicationError(f"reboot of servo {servo_id} failed: {COMM_RESULTS.get(result, result)}",
+                                              servo_id=servo_id, code=result)
+            self._torque_on = False
+            time.sleep(0.05)
+
+    # ---- low level ----------------------------------------------------------------------
+    def _handshake(self) -> None:
+        problems, infos = [], []
+        for sid in self._ids:
+            try:
+                model = self._ping(sid)
+            except ServoCommunicationError as exc:
+                problems.append((sid, f"no reply ({COMM_RESULTS.get(exc.code, exc.code)})"))
+                continue
+            if model != MODEL_XM430_W350:
+                problems.append((sid, f"model {model}, expected {MODEL_XM430_W350} (XM430-W350)"))
+                continue
+            infos.append(ServoInfo(sid, model, self._read(sid, Reg.FIRMWARE_VERSION, check_alert=False)))
+        if problems:
+            raise HandshakeError(self._problem_text("servo handshake failed", problems),
+                                 servo_id=problems[0][0], register=Reg.MODEL_NUMBER, problems=problems)
+        self.servo_info = tuple(infos)
+        self._handshake_ok = True
+
+    def _check_setup(self) -> tuple[tuple[int, str], ...]:
+        want_limit = int(round(self.config.current_limit_ma / MA_PER_CURRENT_UNIT))
+        want_delay = self.config.return_delay_us // 2
+        problems = []
+        for sid in self._ids:
+            mode = self._read(sid, Reg.OPERATING_MODE, check_alert=False)
+            if mode != MODE_CURRENT_BASED_POSITION:
+                problems.append((sid, f"operating mode {mode}, expected {MODE_CURRENT_BASED_POSITION}"))
+            limit = self._read(sid, Reg.CURRENT_LIMIT, check_alert=False)
+            if abs(limit - want_limit) > 1:
+                problems.append((sid, f"current limit {limit} units, expected {want_limit}"))
+            delay = self._read(sid, Reg.RETURN_DELAY_TIME, check_alert=False)
+            if delay != want_delay:
+                problems.append((sid, f"return delay {2 * delay} us, expected {self.config.return_delay_us}"))
+            if self._read(sid, Reg.DRIVE_MODE, check_alert=False) & 0x01:
+                problems.append((sid, "drive mode reverse bit set (direction belongs in the config)"))
+            hw = self._read(sid, Reg.HARDWARE_ERROR_STATUS, check_alert=False)
+            if hw:
+                problems.append((sid, f"hardware error 0x{hw:02x} latched ({describe_hardware_error(hw)}); reboot"))
+        return tuple(problems)
+
+    def _sync_read_all(self) -> tuple[dict[int, list[int]], dict[int, int]]:
+        result, failed = 0, None
+        for attempt in range(self.config.retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            result = self._guard(self._sync_read.txPacket, None, STATE_START)
+            if result != 0:
+                self.stats["tx_failures"] += 1
+                continue
+            data, errors = {}, {}
+            for sid in self._ids:
+                d, result, err = self._guard(lambda: self._ph.readRx(self._port, sid, STATE_LENGTH), sid, STATE_START)
+                if result != 0 or len(d) != STATE_LENGTH:
+                    failed = sid
+                    self._count(result)
+                    break
+                data[sid], errors[sid] = d, err
+            else:
+                return data, errors
+        raise ServoCommunicationError(
+            f"sync read of servo {failed} failed after {self.config.retries + 1} attempts: "
+            f"{COMM_RESULTS.get(result, result)}", servo_id=failed, register=STATE_START, code=result)
+
+    def _ping(self, sid: int) -> int:
+        result = 0
+        for attempt in range(self.config.retries + 1):
+            model, result, err = self._guard(lambda: self._ph.ping(self._port, sid), sid, Reg.MODEL_NUMBER)
+            if result == 0:
+                return model
+            self._count(result)
+        raise ServoCommunicationError(f"servo {sid}: no ping reply", servo_id=sid, register=Reg.MODEL_NUMBER, code=result)
+
+    def _read(self, sid: int, reg: Reg, *, check_alert: bool = True) -> int:
+        size = SIZE[reg]
+        fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
+        value, err = self._transact(lambda: fn(self._port, sid, reg), sid, reg, returns_value=True)
+        self._check_status(sid, reg, err, check_alert)
+        return value
+
+    def _write(self, sid: int, reg: Reg, value: int) -> None:
+        size = SIZE[reg]
+        fn = {1: self._ph.write1ByteTxRx, 2: self._ph.write2ByteTxRx, 4: self._ph.write4ByteTxRx}[size]
+        _, err = self._transact(lambda: fn(self._port, sid, reg, int(value) & ((1 << (8 * size)) - 1)), sid, reg)
+        self._check_status(sid, reg, err, check_alert=reg != Reg.TORQUE_ENABLE or value != 0)
+
+    def _transact(self, call, sid: int, reg: Reg, returns_value: bool = False):
+        result = 0
+        for attempt in range(self.config.retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            out = self._guard(call, sid, reg)
+            value, result, err = out if returns_value else (None, *out)
+            if result == 0:
+                return value, err
+            self._count(result)
+        raise ServoCommunicationError(
+            f"servo {sid} register {reg.name}({int(reg)}): {COMM_RESULTS.get(result, result)} after "
+            f"{self.config.retries + 1} attempts", servo_id=sid, register=reg, code=result)
+
+    def _check_status(self, sid: int, reg: Reg, err: int, check_alert: bool) -> None:
+        if err & 0x7F:
+            raise ServoDeviceError(f"servo {sid} register {reg.name}({int(reg)}): "
+                                   f"{STATUS_ERRORS.get(err & 0x7F, err & 0x7F)}", servo_id=sid, register=reg,
+                                   code=err & 0x7F)
+        if check_alert and err & STATUS_ALERT_BIT:
+            bits = self._read(sid, Reg.HARDWARE_ERROR_STATUS, check_alert=False)
+            self._torque_on = False
+            raise ServoHardwareError(f"servo {sid}: hardware error 0x{bits:02x} ({describe_hardware_error(bits)})",
+                                     servo_id=sid, register=Reg.HARDWARE_ERROR_STATUS, code=bits,
+                                     problems=((sid, describe_hardware_error(bits)),))
+
+    def _guard(self, call, sid, reg):
+        """Run one SDK call; a vanished port becomes a typed error (no retry can help)."""
+        if self._broken is not None:
+            raise ServoCommunicationError(f"servo port {self.config.port} is gone: {self._broken}",
+                                          servo_id=sid, register=reg)
+        try:
+            return call()
+        except Exception as exc:  # serial.SerialException / OSError from a vanished device
+            self._mark_broken(exc)
+            raise ServoCommunicationError(f"servo port {self.config.port} failed: {exc}",
+                                          servo_id=sid, register=reg) from None
+        finally:
+            if self._port is not None:
+                self._port.is_using = False
+
+    def _mark_broken(self, exc: Exception) -> None:
+        self._broken = exc
+        self._torque_on = False
+
+    def _count(self, result: int) -> None:
+        key = {-3001: "timeouts", -3002: "corrupt"}.get(result, "tx_failures")
+        self.stats[key] += 1
+
+    def _require_open(self) -> None:
+        if self._port is None:
+            raise DeviceError("servo bus is not open")
+
+    def _require_handshake(self) -> None:
+        self._require_open()
+        if not self._handshake_ok:
+            raise DeviceError("servo handshake has not passed")
+
+    def _require_zero(self) -> None:
+        if self._zero is None:
+            raise DeviceError("cables are not zeroed: run the zeroing procedure or apply a calibration explicitly")
+
+    @staticmethod
+    def _problem_text(head: str, problems) -> str:
+        return head + ": " + "; ".join(f"servo {sid}: {text}" for sid, text in problems)
