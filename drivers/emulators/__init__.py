@@ -5,9 +5,6 @@ pyserial) opens ``emulator.port`` by path. Emulators run in a background thread;
 is clean and idempotent. Faults are injected on demand (see each class).
 """
 from .dxl_bus import DynamixelBusEmulator, ServoModel
-try:
-    from .grbl import GrblEmulator
-except ImportError:  # TEMP
-    pass
+from .grbl import GrblEmulator
 
 __all__ = ["DynamixelBusEmulator", "ServoModel", "GrblEmulator"]

@@ -1,0 +1,255 @@
+"""Insertion slide (Z axis) and suction pump (flood coolant M8/M9) on one GRBL 1.1 board.
+
+``open()`` soft-resets, waits for the banner and checks $20 (soft limits), $22 (homing),
+$102 (steps/mm) and $132 (Z travel) against the config, without rewriting them;
+``configure()`` writes them explicitly. The slide counts as homed only after a ``$H`` in
+this session; alarms that lose position (1, 3, 6-9) clear it. Moves are absolute
+``G90 G1 Z.. F..`` clamped to ``travel_mm``; insertion h = home_h_mm + h_direction * MPos_z.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+from vertip.core.errors import DeviceError, InvalidInputError
+from vertip.drivers.grbl_link import (GRBL_ALARMS, POSITION_KEPT_ALARMS, GrblAlarm, GrblCommunicationError,
+                                      GrblError, GrblLink, GrblStatus)
+from vertip.drivers.hwconfig import SlideConfig
+from vertip.drivers.interfaces import SlideState
+
+__all__ = ["GrblSlide", "GrblPump", "GrblError", "GrblAlarm", "GrblCommunicationError", "GrblSetupError"]
+
+
+class GrblSetupError(DeviceError):
+    """GRBL settings differ from the config; ``problems`` lists them (run ``configure()``)."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = tuple(problems)
+        super().__init__("GRBL settings differ from config (run configure()): " + "; ".join(problems))
+
+
+class GrblSlide:
+    """``Slide`` over GRBL. ``pump()`` returns the ``Pump`` sharing this board's link."""
+
+    def __init__(self, config: SlideConfig, *, link: GrblLink | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.travel_mm = tuple(config.travel_mm)
+        self.link = link or GrblLink(config, clock=clock)
+        self._homed = False
+        self._homing = False
+        self._homing_error: Exception | None = None
+        self._opened = False
+        self.setup_problems: tuple[str, ...] = ()
+        self.link.on_alarm.append(self._on_alarm)
+
+    def pump(self) -> "GrblPump":
+        return GrblPump(self.link)
+
+    # ---- life cycle ---------------------------------------------------------------------
+    def __enter__(self) -> "GrblSlide":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self, *, check_setup: bool = True) -> None:
+        if self._opened:
+            return
+        self.link.open()
+        self._opened = True
+        self._homed = False
+        self.setup_problems = tuple(self._check_setup())
+        if check_setup and self.setup_problems:
+            self.close()
+            raise GrblSetupError(list(self.setup_problems))
+
+    def configure(self) -> None:
+        """Write $20=1, $22=1, $102 and $132 (needs Idle or Alarm state)."""
+        lo, hi = self.config.travel_mm
+        span = max(abs(self.config.z_from_h(lo)), abs(self.config.z_from_h(hi)))
+        for line in ("$22=1", "$20=1", f"$102={self.config.steps_per_mm:.3f}", f"$132={span:.3f}"):
+            self.link.command(line)
+        self.link.settings = self.link.read_settings()
+        self.setup_problems = tuple(self._check_setup())
+        if self.setup_problems:
+            raise GrblSetupError(list(self.setup_problems))
+
+    def close(self) -> None:
+        """Feed hold if moving, then release the link. Idempotent."""
+        if not self._opened:
+            return
+        self._opened = False
+        try:
+            if self.link.is_open and self.link.broken is None:
+                st = self.link.status()
+                if st.state in ("Run", "Jog", "Home"):
+                    self.link.realtime(b"!")
+        except DeviceError:
+            pass
+        finally:
+            self.link.close()
+
+    # ---- commands -----------------------------------------------------------------------
+    def home(self) -> None:
+        """Send ``$H``; returns once sent. ``state().status`` is "homing" until it completes."""
+        if self._homing:
+            return
+        self._homing_error = None
+        self._homing, self._homed = True, False
+        try:
+            self.link.send_line("$H", timeout_s=self.config.homing_timeout_s, on_done=self._homing_done)
+        except BaseException:
+            self._homing = False
+            raise
+
+    def _homing_done(self, p) -> None:
+        self._homing = False
+        self._homing_error = p.error
+        self._homed = p.error is None
+        if p.error is None:
+            self.link.alarm = None
+
+    def move_to(self, h_mm: float, feed_mm_s: float) -> float:
+        """Absolute move to h (clamped to travel), feed clamped to (0, max_feed_mm_s]."""
+        h, f = float(h_mm), float(feed_mm_s)
+        if not (math.isfinite(h) and math.isfinite(f)) or f <= 0:
+            raise InvalidInputError(f"move_to needs finite h and feed > 0, got h={h_mm!r} feed={feed_mm_s!r}")
+        if self._homing:
+            raise DeviceError("slide is homing")
+        if not self._homed:
+            raise DeviceError("slide is not homed: call home() first")
+        lo, hi = self.travel_mm
+        h = min(max(h, lo), hi)
+        f = min(f, self.config.max_feed_mm_s)
+        z = self.config.z_from_h(h)
+        self.link.command(f"G90 G1 Z{z:.3f} F{f * 60.0:.1f}")
+        return h
+
+    def feed_hold(self) -> None:
+        self.link.realtime(b"!")
+
+    def resume(self) -> None:
+        """Cycle start ``~`` after a feed hold."""
+        self.link.realtime(b"~")
+
+    def abort(self) -> None:
+        """Soft reset 0x18: motion stops now (GRBL raises ALARM:3 if it was moving)."""
+        self._homing = False
+        self.link.soft_reset()
+
+    def reset(self) -> None:
+        """Soft reset, then unlock ($X) if locked. Homed is kept only if position survived."""
+        was_alarm = self.link.alarm
+        try:
+            st = self.link.status()
+            moving = st.state in ("Run", "Jog", "Home") or st.state.startswith("Hold")
+        except GrblCommunicationError:
+            moving = True
+        self._homing = False
+        t0 = self.link.now()
+        self.link.soft_reset()
+        if moving or (was_alarm is not None and was_alarm not in POSITION_KEPT_ALARMS):
+            self._homed = False
+        if self.link.wait_status(after_s=t0).state == "Alarm":
+            t1 = self.link.now()
+            self.link.command("$X")
+            self.link.wait_status(after_s=t1)
+        self.link.alarm = None
+
+    def state(self) -> SlideState:
+        st = self.link.status()
+        h = self.config.h_from_z(st.mpos_z_mm)
+        alarm = None
+        if self._homing or st.state == "Home":
+            status = "homing"
+        elif st.state == "Alarm":
+            status = "alarm"
+            code = self.link.alarm
+            alarm = f"ALARM:{code} {GRBL_ALARMS.get(code, '')}".strip() if code is not None else "locked (home or unlock)"
+        elif st.state.startswith("Hold") or st.state.startswith("Door"):
+            status = "hold"
+        elif st.state in ("Run", "Jog"):
+            status = "moving"
+        else:
+            status = "idle" if self._homed else "unhomed"
+        if self._homing_error is not None and status != "alarm":
+            alarm = str(self._homing_error)
+        return SlideState(t_s=st.t_s, position_mm=h, status=status, homed=self._homed, alarm=alarm)
+
+    def raw_status(self) -> GrblStatus:
+        return self.link.status()
+
+    # ---- internals ------------------------------------------------------------------------
+    def _on_alarm(self, code: int) -> None:
+        if code not in POSITION_KEPT_ALARMS:
+            self._homed = False
+
+    def _check_setup(self) -> list[str]:
+        s = self.link.settings
+        problems = []
+        if s.get(22) != 1:
+            problems.append(f"$22 (homing) = {s.get(22)}, expected 1")
+        if s.get(20) != 1:
+            problems.append(f"$20 (soft limits) = {s.get(20)}, expected 1")
+        if s.get(102) is None or abs(s[102] - self.config.steps_per_mm) > 1e-3:
+            problems.append(f"$102 (Z steps/mm) = {s.get(102)}, expected {self.config.steps_per_mm}")
+        lo, hi = self.config.travel_mm
+        span = max(abs(self.config.z_from_h(lo)), abs(self.config.z_from_h(hi)))
+        zs = (self.config.z_from_h(lo), self.config.z_from_h(hi))
+        if max(zs) > 1e-9:
+            problems.append(f"travel_mm maps to Z up to {max(zs):.3f} > 0: GRBL's homed space is Z <= 0")
+        if s.get(132) is None or s[132] + 1e-6 < span:
+            problems.append(f"$132 (Z max travel) = {s.get(132)} mm, config needs >= {span:.3f}")
+        return problems
+
+
+class GrblPump:
+    """``Pump`` on GRBL's flood-coolant pin. ``is_on()`` follows GRBL's own accessory report."""
+
+    def __init__(self, link: GrblLink) -> None:
+        self.link = link
+        self._commanded = False
+        self._opened = False
+
+    def __enter__(self) -> "GrblPump":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> None:
+        if not self._opened:
+            self.link.open()
+            self._opened = True
+
+    def set(self, on: bool) -> None:
+        self.link.command("M8" if on else "M9")
+        self._commanded = bool(on)
+
+    def is_on(self) -> bool:
+        try:
+            flood = self.link.status().flood_on
+        except GrblCommunicationError:
+            return self._commanded
+        return self._commanded if flood is None else flood
+
+    def close(self) -> None:
+        """M9; if GRBL refuses (alarm lock), a soft reset turns the coolant pin off."""
+        if not self._opened:
+            return
+        self._opened = False
+        try:
+            if self.link.is_open and self.link.broken is None:
+                try:
+                    self.link.command("M9")
+                except (GrblError, GrblAlarm, DeviceError):
+                    self.link.soft_reset()
+        except DeviceError:
+            pass
+        finally:
+            self._commanded = False
+            self.link.close()
