@@ -1,0 +1,1 @@
+"""HTTP/WebSocket routers, one per concern."""

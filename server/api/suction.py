@@ -1,0 +1,165 @@
+"""Suction endpoints: image upload/capture, image->surface calibration, planning, start.
+
+Planning and decoding run in the planning executor, never on the event loop. The core
+algorithms live in vertip.core.suction (suction engineer); this router only adapts them.
+"""
+from __future__ import annotations
+
+import asyncio
+import io
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, Depends, File, Query, UploadFile
+from fastapi.responses import Response
+
+from vertip.core.errors import DeviceError, InvalidInputError
+from vertip.server.deps import AppContext, ctx, require_control, require_token
+from vertip.server.errors import NotFound, PayloadTooLarge, UnsupportedMedia
+from vertip.server.models import CalibrationRequest, PlanRequest, SuctionStartRequest
+
+router = APIRouter(prefix="/api/suction", tags=["suction"], dependencies=[Depends(require_token)])
+_ids = itertools.count(1)
+MAX_IMAGES = 16
+
+
+@dataclass
+class Store:
+    images: dict[str, dict[str, Any]] = field(default_factory=dict)
+    plans: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def add_image(self, rgb: np.ndarray, source: str, calibration: Any = None) -> str:
+        iid = f"i{next(_ids)}"
+        self.images[iid] = {"rgb": rgb, "source": source, "calibration": calibration}
+        while len(self.images) > MAX_IMAGES:
+            self.images.pop(next(iter(self.images)))
+        return iid
+
+    def image(self, iid: str) -> dict[str, Any]:
+        im = self.images.get(iid)
+        if im is None:
+            raise NotFound(f"no image {iid!r}; upload one (POST /api/suction/image) or capture (POST /api/suction/capture)")
+        return im
+
+    def plan(self, pid: str) -> dict[str, Any]:
+        p = self.plans.get(pid)
+        if p is None:
+            raise NotFound(f"no plan {pid!r}; make one with POST /api/suction/plan")
+        return p
+
+
+def store(c: AppContext) -> Store:
+    if c.suction is None:
+        c.suction = Store()
+    return c.suction
+
+
+async def _in_executor(c: AppContext, fn, *args):
+    return await asyncio.get_running_loop().run_in_executor(c.executor, fn, *args)
+
+
+def _decode(data: bytes, max_bytes: int) -> np.ndarray:
+    from vertip.core.suction.image import decode_image
+    try:
+        return decode_image(data, max_bytes=max_bytes)
+    except InvalidInputError as exc:
+        if "could not decode" in str(exc) or "empty" in str(exc):
+            raise UnsupportedMedia(f"upload is not a readable image: {exc}") from None
+        raise
+
+
+@router.post("/image", status_code=201)
+async def upload(file: UploadFile = File(...), c: AppContext = Depends(ctx), _=Depends(require_control)):
+    cap = c.config.max_image_bytes
+    buf = io.BytesIO()
+    while chunk := await file.read(1 << 20):
+        buf.write(chunk)
+        if buf.tell() > cap:
+            raise PayloadTooLarge(f"image is over the {cap}-byte limit; send a smaller PNG/JPEG")
+    rgb = await _in_executor(c, _decode, buf.getvalue(), cap)
+    iid = store(c).add_image(rgb, "upload")
+    return {"image_id": iid, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]), "calibrated": False}
+
+
+@router.post("/capture", status_code=201)
+async def capture(c: AppContext = Depends(ctx), _=Depends(require_control)):
+    rig = c.loop.rig
+    cam = getattr(rig, "endoscope", None)
+    if cam is None:
+        raise DeviceError("this rig has no endoscope camera: upload an image instead")
+    frame = await asyncio.get_running_loop().run_in_executor(c.loop.io, cam.latest)
+    if frame is None:
+        raise DeviceError("the endoscope has not delivered a frame yet; retry in a second")
+    calib = getattr(rig, "endoscope_homography", None)
+    iid = store(c).add_image(np.ascontiguousarray(frame.color_rgb), "endoscope", calib)
+    return {"image_id": iid, "width": int(frame.color_rgb.shape[1]), "height": int(frame.color_rgb.shape[0]),
+            "calibrated": calib is not None}
+
+
+@router.get("/image/{iid}")
+async def get_image(iid: str, overlay: bool = Query(False), c: AppContext = Depends(ctx)):
+    im = store(c).image(iid)
+
+    def render() -> bytes:
+        rgb = im["rgb"].copy()
+        if overlay:
+            plan = next((p for p in reversed(list(store(c).plans.values())) if p["image_id"] == iid), None)
+            if plan is not None:
+                if plan.get("mask") is not None:
+                    m = plan["mask"].astype(bool)
+                    rgb[m] = (0.5 * rgb[m] + 0.5 * np.array([0, 255, 255])).astype(np.uint8)
+                pts = np.asarray(plan.get("path_px") or [], np.int32).reshape(-1, 1, 2)
+                if len(pts) > 1:
+                    cv2.polylines(rgb, [pts], False, (255, 255, 0), 2)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        return png.tobytes()
+
+    return Response(await _in_executor(c, render), media_type="image/png")
+
+
+@router.post("/calibration")
+async def calibration(body: CalibrationRequest, c: AppContext = Depends(ctx), _=Depends(require_control)):
+    if len(body.pixels) != len(body.rcm_mm):
+        raise InvalidInputError(f"pixels ({len(body.pixels)}) and rcm_mm ({len(body.rcm_mm)}) need the same length")
+    px = np.asarray(body.pixels, float)
+    mm = np.asarray([p[:2] for p in body.rcm_mm], float)
+    if any(len(p) not in (2, 3) for p in body.rcm_mm) or not np.all(np.isfinite(mm)):
+        raise InvalidInputError("rcm_mm entries must be [x, y] or [x, y, z] finite numbers")
+    from vertip.core.suction import homography as hmod  # suction engineer's module
+    result = hmod.fit_homography(px, mm)
+    s = store(c)
+    targets = [s.image(body.image_id)] if body.image_id else list(s.images.values())
+    for im in targets:
+        im["calibration"] = result
+    return {"reprojection_error_px": float(getattr(result, "reprojection_error_px", np.nan)),
+            "homography": np.asarray(getattr(result, "h", getattr(result, "matrix", np.eye(3)))).tolist(),
+            "applied_to": [k for k, v in s.images.items() if v in targets]}
+
+
+@router.post("/plan")
+async def plan(body: PlanRequest, c: AppContext = Depends(ctx)):
+    from vertip.server.suction_adapter import make_plan
+    s = store(c)
+    im = s.image(body.image_id)
+    plan_d = await _in_executor(c, make_plan, c.config.geometry, im, body)
+    pid = f"s{next(_ids)}"
+    plan_d["plan_id"], plan_d["image_id"] = pid, body.image_id
+    s.plans[pid] = plan_d
+    while len(s.plans) > MAX_IMAGES:
+        s.plans.pop(next(iter(s.plans)))
+    if c.scene is not None and plan_d.get("path_rcm_mm"):
+        c.scene.set_suction(np.asarray(plan_d["path_rcm_mm"]), plan_d.get("region_rcm_mm"))
+    return {k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")}
+
+
+@router.post("/start", status_code=201)
+async def start(body: SuctionStartRequest, c: AppContext = Depends(ctx), client_id: str = Depends(require_control)):
+    from vertip.server.suction_adapter import make_suction_spec
+    from vertip.server.states import Request as Req
+    plan_d = store(c).plan(body.plan_id)
+    spec = make_suction_spec(c.config.geometry, plan_d, body, client_id)
+    snap = await c.loop.request(Req.RUN, spec)
+    return {"run_id": snap["run"]["run_id"], "recording_id": snap["run"]["recording_id"], "run": snap["run"]}

@@ -1,0 +1,138 @@
+"""App factory: ``create_app(config, *, rig=None)`` -> FastAPI with the control loop in its lifespan."""
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from vertip.server.auth import Lease
+from vertip.server.config import ServerConfig
+from vertip.server.deps import AppContext
+from vertip.server.errors import install_handlers
+from vertip.server.loop import ControlLoop
+from vertip.server.pipeline import Pipeline, default_pipeline
+from vertip.server.recording import software_version
+from vertip.server.telemetry import Hub
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+UPLOAD_PATHS = ("/api/suction/image",)
+
+
+class BodyLimit:
+    """Pure ASGI middleware: refuse bodies over the cap with 413 before the route reads them."""
+
+    def __init__(self, app, max_bytes: int, upload_max_bytes: int):
+        self.app, self.max_bytes, self.upload_max = app, max_bytes, upload_max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        cap = self.upload_max if scope["path"] in UPLOAD_PATHS else self.max_bytes
+        headers = dict(scope.get("headers") or [])
+        cl = headers.get(b"content-length")
+        too_big = JSONResponse({"error": "too_large", "field": None,
+                                "detail": f"request body is over the {cap}-byte limit for {scope['path']}"},
+                               status_code=413)
+        if cl is not None:
+            try:
+                if int(cl) > cap:
+                    return await too_big(scope, receive, send)
+            except ValueError:
+                pass
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > cap:
+                    raise _TooLarge()
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await too_big(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def make_rig(config: ServerConfig):
+    if config.hardware:
+        from vertip.drivers.hardware import open_rig  # lazy: SDKs load only for the real rig
+        return open_rig(config.hardware)
+    from vertip.drivers.sim import make_sim_rig
+    return make_sim_rig(config.geometry, scenario=config.scenario, seed=config.seed, camera_fps=config.camera_fps)
+
+
+def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | None = None) -> FastAPI:
+    config = config.with_token()
+    rig = rig if rig is not None else make_rig(config)
+    pipeline = pipeline if pipeline is not None else default_pipeline(config.geometry, rig)
+    lease = Lease(config.lease_s)
+    loop = ControlLoop(config, rig, pipeline, lease=lease)
+    hub = Hub(config.telemetry_queue)
+    loop.publishers.append(hub.publish)
+    context = AppContext(config=config, loop=loop, lease=lease, hub=hub,
+                         executor=concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="vertip-plan"))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if config.viser:
+            try:
+                from vertip.server.scene import Scene
+                context.scene = Scene(config.geometry, port=config.viser_port, host="127.0.0.1")
+                context.viser_url = context.scene.url
+                loop.tick_listeners.append(context.scene.push_tick)
+            except Exception as exc:  # the console works without the 3-D view; say why
+                loop.events.append({"t_s": 0.0, "level": "warning", "kind": "viser", "message": f"viser off: {exc}"})
+        await loop.start()
+        try:
+            yield
+        finally:
+            for rp in list(context.replays.values()):
+                rp.control("stop")
+            await loop.stop()
+            if context.suction is not None and hasattr(context.suction, "close"):
+                context.suction.close()
+            if context.scene is not None:
+                context.scene.close()
+            context.executor.shutdown(wait=False, cancel_futures=True)
+
+    app = FastAPI(title="Vertip console", version=software_version(), lifespan=lifespan,
+                  description="Control console of the verticalised-tip soft suction robot. "
+                              "Auth: 'Authorization: Bearer <token>' on every /api route except /api/health.")
+    app.state.ctx = context
+    install_handlers(app)
+    from vertip.server.api import recordings, runs, suction, system, telemetry
+    app.include_router(system.public)
+    app.include_router(system.router)
+    app.include_router(runs.router)
+    app.include_router(recordings.router)
+    app.include_router(suction.router)
+    app.include_router(telemetry.router)
+    _mount_web(app)
+    app.add_middleware(BodyLimit, max_bytes=config.max_body_bytes, upload_max_bytes=config.max_image_bytes + 65536)
+    return app
+
+
+def _mount_web(app: FastAPI) -> None:
+    index = WEB_DIR / "index.html"
+
+    @app.get("/", include_in_schema=False)
+    async def shell():
+        if index.is_file():
+            return FileResponse(index, media_type="text/html")
+        return HTMLResponse("<!doctype html><title>Vertip</title><h1>Vertip console</h1>"
+                            "<p>The web page is not built yet. The API is live: see <a href='/docs'>/docs</a>.</p>")
+
+    # /static/<path> serves web/<path> (no auth: the page shell holds no robot data)
+    app.mount("/static", StaticFiles(directory=WEB_DIR, check_dir=False), name="static")

@@ -1,0 +1,44 @@
+"""Shared FastAPI dependencies: the app context, the token check, the control lease."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import Request
+
+from vertip.server.auth import Lease, check_token, client_id_of
+from vertip.server.config import ServerConfig
+from vertip.server.telemetry import Hub
+
+
+@dataclass
+class AppContext:
+    config: ServerConfig
+    loop: Any  # ControlLoop
+    lease: Lease
+    hub: Hub
+    scene: Any = None
+    replays: dict[str, Any] = field(default_factory=dict)
+    suction: Any = None
+    executor: Any = None  # planning executor
+    viser_url: str | None = None
+
+
+def ctx(request: Request) -> AppContext:
+    return request.app.state.ctx
+
+
+def require_token(request: Request) -> None:
+    c: AppContext = request.app.state.ctx
+    check_token(c.config.token, request.headers, request.query_params)
+    cid = request.headers.get("x-client-id")
+    if cid:
+        c.lease.heartbeat(cid)
+
+
+def require_control(request: Request) -> str:
+    """The caller must hold (or be implicitly granted) the control lease; returns its client id."""
+    c: AppContext = request.app.state.ctx
+    cid = client_id_of(request)
+    c.lease.require(cid)
+    return cid

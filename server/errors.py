@@ -1,0 +1,102 @@
+"""Server-side errors and the one place that maps every typed error to an HTTP answer."""
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from vertip.core.errors import (CommunicationError, ConfigError, DeviceError, InvalidInputError, LimitError,
+                                StaleDataError, UnreachableError, VertipError)
+
+
+class StateConflict(VertipError):
+    """A request is illegal in the current operating state (HTTP 409)."""
+
+    def __init__(self, message: str, *, state: str, needed: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.state, self.needed = state, tuple(needed)
+
+
+class LeaseConflict(VertipError):
+    """Another operator holds control (HTTP 409)."""
+
+    def __init__(self, message: str, holder: dict[str, Any] | None):
+        super().__init__(message)
+        self.holder = holder
+
+
+class NotFound(VertipError):
+    """An id that does not exist (HTTP 404)."""
+
+
+class Unauthorized(VertipError):
+    """Missing or wrong operator token (HTTP 401)."""
+
+
+class PayloadTooLarge(VertipError):
+    """Body over the configured cap (HTTP 413)."""
+
+
+class UnsupportedMedia(VertipError):
+    """Upload is not an image (HTTP 415)."""
+
+
+_STATUS: list[tuple[type, int, str]] = [
+    (Unauthorized, 401, "unauthorized"),
+    (StateConflict, 409, "conflict"),
+    (LeaseConflict, 409, "conflict"),
+    (NotFound, 404, "not_found"),
+    (PayloadTooLarge, 413, "too_large"),
+    (UnsupportedMedia, 415, "unsupported_media"),
+    (UnreachableError, 422, "unreachable"),
+    (LimitError, 422, "limit"),
+    (InvalidInputError, 422, "invalid_input"),
+    (ConfigError, 422, "invalid_config"),
+    (StaleDataError, 503, "stale_data"),
+    (CommunicationError, 503, "communication"),
+    (DeviceError, 503, "device"),
+    (VertipError, 500, "error"),
+]
+
+
+def error_body(exc: Exception) -> tuple[int, dict[str, Any]]:
+    for cls, code, kind in _STATUS:
+        if isinstance(exc, cls):
+            body: dict[str, Any] = {"error": kind, "detail": str(exc), "field": getattr(exc, "field", None)}
+            if isinstance(exc, StateConflict):
+                body.update(state=exc.state, needed=list(exc.needed))
+            if isinstance(exc, LeaseConflict):
+                body["holder"] = exc.holder
+            return code, body
+    return 500, {"error": "internal", "detail": f"{type(exc).__name__}: {exc}", "field": None}
+
+
+def install_handlers(app: FastAPI) -> None:
+    @app.exception_handler(VertipError)
+    async def _vertip(_: Request, exc: VertipError):
+        code, body = error_body(exc)
+        headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
+        return JSONResponse(body, status_code=code, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        first = errs[0] if errs else {}
+        loc = [str(p) for p in first.get("loc", ()) if p != "body"]
+        kind = first.get("type", "")
+        if kind == "json_invalid":
+            return JSONResponse({"error": "malformed_json", "field": None,
+                                 "detail": f"request body is not valid JSON: {first.get('msg', '')}"}, status_code=400)
+        detail = "; ".join(f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'body') or 'body'}: {e.get('msg')}"
+                           for e in errs[:5])
+        return JSONResponse({"error": "invalid_input", "field": ".".join(loc) or None, "detail": detail},
+                            status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException):
+        kinds = {404: "not_found", 405: "method_not_allowed", 413: "too_large", 401: "unauthorized"}
+        return JSONResponse({"error": kinds.get(exc.status_code, "http"), "detail": str(exc.detail), "field": None},
+                            status_code=exc.status_code)
