@@ -1,0 +1,316 @@
+"""Visual-feedback tip controller (Section III-E) with a better default law and degraded modes.
+
+Both laws integrate in u-coordinates, u_k = theta_k (cos phi_k, sin phi_k) per segment. Cables are
+linear in u (q = -B u, eq. 6), so J_qpsi = -B du/dpsi and the paper's q_dot = J_qpsi (psi_d_dot +
+K_P e_psi) (31) is exactly u_cmd_dot = u_d_dot + K_P e_u; u has no wrap-around and no singularity
+at theta = 0 (where phi, and e_psi, are undefined).
+
+law="paper": e_psi from the measured segment tips through (5) per segment (the second in segment
+  1's measured tip frame), desired psi from the verticalised IK, slide closing z by (26):
+  u_cmd = u_ff + du,  du += K e_u;   h_cmd = h_ff + dh,  dh += K_z (z_ref - z_tip).
+law="improved" (default): task-space resolved rate with integral action on y = (tip xyz, tip
+  tangent xy), the tangent taken from the measured configuration (length-independent through (5)),
+  J = dy/d(u, h) of the model at the current command (5x5, damped inverse), plus a feed-forward
+  lead of ``lead_s`` that cancels the body's viscoelastic lag. It corrects what the paper's law
+  cannot: segment-length mismatch (config right, tip wrong) and the tip tilt from coupling.
+
+Discrete time: the paper runs (31) at the camera's 20 Hz with K_P = 0.1 "per tick" (integration
+step included). The continuous gain is k = -ln(1 - K_P) * 20 Hz (2.1 1/s); at any tick dt the gain
+used is K_dt = 1 - (1 - K_P)^(20 dt), which gives the same error decay per second at every rate.
+lambda (29) is the plant's realised/modelled configuration rate; it does not enter (31), only the
+predicted Lyapunov rate (35) we report: V = 1/2 e'K e, V_dot = (1-lambda) e'K psi_d_dot - lambda e'KKe.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import RobotGeometry
+from .errors import InvalidInputError
+from .ik import PointIK, wrap_angle
+from .kinematics import cables_from_config, config_from_cables, forward, segment_config_from_position, segment_rotation
+from .plant import NOZZLE_MARKER_OFFSETS_MM
+from .types import Command, TipState
+
+MODES = ("closed", "open")
+LAWS = ("improved", "paper")
+DEGRADED = ("ok", "hold", "pause")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    mode: str = "closed"
+    law: str = "improved"
+    lambda_: float = 0.5
+    kp: float | tuple[float, ...] = 0.1  # paper law, per tick at reference_rate_hz (per-axis allowed: 4 values)
+    kz: float = 0.1  # paper law slide loop, per tick
+    k_task: float = 0.35  # improved law, per tick
+    reference_rate_hz: float = 20.0
+    lead_s: float | None = None  # feed-forward lag compensation; None: 0 (paper), 0.11 (improved)
+    model_lag_s: float = 0.11  # nominal body lag for the estimator's model aiding
+    max_age_hold_s: float = 0.3
+    max_age_pause_s: float = 1.0
+    max_correction_rad: float = 0.4  # anti-windup bound per segment on |du|
+    max_slide_correction_mm: float = 15.0
+    damping: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise InvalidInputError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.law not in LAWS:
+            raise InvalidInputError(f"law must be one of {LAWS}, got {self.law!r}")
+        kp = np.atleast_1d(np.asarray(self.kp, float))
+        if kp.shape not in ((1,), (4,)) or np.any(~np.isfinite(kp)) or np.any(kp <= 0) or np.any(kp >= 1):
+            raise InvalidInputError("kp must be one value or 4 values in (0, 1) (gain per tick)")
+        for name in ("kz", "k_task"):
+            v = getattr(self, name)
+            if not (0 < v < 1):
+                raise InvalidInputError(f"{name} must be in (0, 1) (gain per tick), got {v}")
+        if not (0 < self.max_age_hold_s <= self.max_age_pause_s):
+            raise InvalidInputError("need 0 < max_age_hold_s <= max_age_pause_s")
+        if not (self.lambda_ > 0 and self.reference_rate_hz > 0):
+            raise InvalidInputError("lambda_ and reference_rate_hz must be > 0")
+
+    @property
+    def lead(self) -> float:
+        if self.lead_s is not None:
+            return float(self.lead_s)
+        return 0.11 if self.law == "improved" else 0.0
+
+    def gain_per_dt(self, k_tick: np.ndarray | float, dt_s: float) -> np.ndarray:
+        """K_dt = 1 - (1 - K_tick)^(rate * dt): the same decay per second at any tick rate."""
+        return 1.0 - np.power(1.0 - np.asarray(k_tick, float), self.reference_rate_hz * dt_s)
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    command: Command
+    degraded: str  # "ok" | "hold" | "pause"
+    psi_desired: np.ndarray  # (4,) verticalised IK of the reference
+    h_desired_mm: float
+    error_mm: np.ndarray  # (3,) reference - measured tip (zeros when no fresh measurement)
+    error_psi: np.ndarray  # (4,) e_u (paper law's configuration error in u-coordinates)
+    lyapunov_v: float  # (33)
+    lyapunov_vdot_pred: float  # (35)
+    age_s: float
+    law: str
+
+
+def psi_to_u(psi: np.ndarray) -> np.ndarray:
+    psi = np.asarray(psi, float)
+    u = np.empty_like(psi)
+    u[..., 0::2] = psi[..., 0::2] * np.cos(psi[..., 1::2])
+    u[..., 1::2] = psi[..., 0::2] * np.sin(psi[..., 1::2])
+    return u
+
+
+def u_to_psi(u: np.ndarray) -> np.ndarray:
+    u = np.asarray(u, float)
+    psi = np.empty_like(u)
+    psi[..., 0::2] = np.hypot(u[..., 0::2], u[..., 1::2])
+    psi[..., 1::2] = np.arctan2(u[..., 1::2], u[..., 0::2])
+    return psi
+
+
+def clamp_command(geometry: RobotGeometry, psi_rad, h_mm: float, *, pump_on: bool = False,
+                  clamped: tuple[str, ...] = ()) -> Command:
+    """Pure last guard: theta in [0, theta_max], phi wrapped, |q| <= cable_travel_mm, h in slide travel.
+    Raises InvalidInputError on NaN/inf (nothing non-finite is ever turned into a command)."""
+    psi = np.array(psi_rad, dtype=float).reshape(-1)
+    if psi.shape != (2 * geometry.n_segments,) or not np.all(np.isfinite(psi)) or not math.isfinite(float(h_mm)):
+        raise InvalidInputError("command psi/h must be finite with shape (2n,)")
+    hit = list(clamped)
+    th = psi[0::2]
+    if np.any(th < 0):  # a negative bend is the same bend in the opposite plane
+        neg = th < 0
+        psi[1::2][neg] += np.pi
+        th[neg] = -th[neg]
+    if np.any(th > geometry.theta_max_rad):
+        hit.append("theta_max")
+        th[:] = np.minimum(th, geometry.theta_max_rad)
+    psi[0::2] = th
+    psi[1::2] = wrap_angle(psi[1::2])
+    q = cables_from_config(geometry, psi)
+    if np.any(np.abs(q) > geometry.cable_travel_mm):
+        hit.append("cable_travel")
+        q = np.clip(q, -geometry.cable_travel_mm, geometry.cable_travel_mm)
+        psi = config_from_cables(geometry, q)
+        psi[0::2] = np.minimum(psi[0::2], geometry.theta_max_rad)
+        q = np.clip(cables_from_config(geometry, psi), -geometry.cable_travel_mm, geometry.cable_travel_mm)
+    h = float(h_mm)
+    if h < geometry.slide_min_mm or h > geometry.slide_max_mm:
+        hit.append("slide_travel")
+        h = min(max(h, geometry.slide_min_mm), geometry.slide_max_mm)
+    return Command(psi_rad=psi, cables_mm=q, slide_mm=h, pump_on=bool(pump_on), clamped=tuple(dict.fromkeys(hit)))
+
+
+def measured_config(geometry: RobotGeometry, seg_tips_mm: np.ndarray, h_mm: float) -> np.ndarray:
+    """psi_c from measured segment tips via (5): segment 1 in the base frame, segment 2 in
+    segment 1's (measured) tip frame."""
+    base = np.array([0.0, 0.0, geometry.rcm_to_base_mm + h_mm])
+    p1 = seg_tips_mm[0] - base
+    th1, ph1 = segment_config_from_position(p1)
+    r1 = segment_rotation(th1, ph1)
+    th2, ph2 = segment_config_from_position(r1.T @ (seg_tips_mm[1] - seg_tips_mm[0]))
+    return np.array([float(th1), float(ph1), float(th2), float(ph2)])
+
+
+def tangent_xy_from_config(geometry: RobotGeometry, psi: np.ndarray) -> np.ndarray:
+    return forward(geometry, psi).tip_rotation[..., :2, 2]
+
+
+class TipController:
+    """One instance per run. ``update`` is called once per control tick."""
+
+    def __init__(self, geometry: RobotGeometry, config: ControllerConfig | None = None):
+        if geometry.n_segments != 2:
+            raise InvalidInputError("TipController drives the two-segment verticalised robot")
+        self.geometry = geometry
+        self.config = config or ControllerConfig()
+        self._ik = PointIK(geometry)
+        self.reset(np.zeros(4), geometry.slide_min_mm)
+
+    # ---- state --------------------------------------------------------------------------
+    def reset(self, psi_rad=None, h_mm: float | None = None) -> None:
+        """Re-seed from the actual state: the next command equals (psi, h) exactly (no jump);
+        the integral terms then move it toward the reference."""
+        psi = np.zeros(4) if psi_rad is None else np.asarray(psi_rad, float)
+        h = self.geometry.slide_min_mm if h_mm is None else float(h_mm)
+        if psi.shape != (4,) or not np.all(np.isfinite(psi)) or not math.isfinite(h):
+            raise InvalidInputError("reset needs finite psi (4,) and h")
+        self._seed: tuple[np.ndarray, float] | None = (psi_to_u(psi), h)
+        self._du = np.zeros(4)
+        self._dh = 0.0
+        self._u_lag = psi_to_u(psi)
+        self._last_cmd = clamp_command(self.geometry, psi, h)
+        self._last_h = h
+        self._prev_psi_d: np.ndarray | None = None
+        self._t_last: float | None = None
+
+    @property
+    def last_command(self) -> Command:
+        return self._last_cmd
+
+    def model_markers_mm(self) -> dict[str, np.ndarray]:
+        """Marker positions predicted from the commanded configuration through a nominal lag
+        (pass to TipEstimator.update(model_points_mm=...) for occlusion bridging)."""
+        pose = forward(self.geometry, u_to_psi(self._u_lag), self._last_h)
+        tips, t = pose.seg_tips_mm, pose.tip_rotation[:, 2]
+        o1, o2 = NOZZLE_MARKER_OFFSETS_MM
+        return {"seg1_tip": tips[0], "seg2_tip": tips[1], "tip_marker_1": tips[1] + o1 * t,
+                "tip_marker_2": tips[1] + o2 * t}
+
+    # ---- helpers ------------------------------------------------------------------------
+    def _ff(self, ref: np.ndarray) -> tuple[np.ndarray, float]:
+        th1, ph1, th2, ph2, h = self._ik.solve(float(ref[0]), float(ref[1]), float(ref[2]))
+        return np.array([th1, ph1, th2, ph2]), h
+
+    def _task(self, u: np.ndarray, h: float) -> np.ndarray:
+        """y = (tip xyz, tip tangent xy) of the model for (..., 4) u."""
+        pose = forward(self.geometry, u_to_psi(u), h)
+        return np.concatenate([pose.tip_mm, pose.tip_rotation[..., :2, 2]], axis=-1)
+
+    def _task_jacobian(self, u: np.ndarray, h: float) -> np.ndarray:
+        eps = 1e-5
+        batch = np.vstack([u, u + eps * np.eye(4)])
+        y = self._task(batch, h)
+        j = np.zeros((5, 5))
+        j[:, :4] = ((y[1:] - y[0]) / eps).T
+        j[2, 4] = 1.0  # d tip_z / d h
+        return j
+
+    # ---- main ---------------------------------------------------------------------------
+    def update(self, ref_tip_mm, ref_vel_mm_s, state: TipState | None, now_s: float, dt_s: float) -> ControlOutput:
+        c, g = self.config, self.geometry
+        ref = np.asarray(ref_tip_mm, dtype=float).reshape(-1)
+        if ref.shape != (3,) or not np.all(np.isfinite(ref)):
+            raise InvalidInputError(f"ref_tip_mm must be 3 finite numbers, got {ref_tip_mm!r}")
+        if not (math.isfinite(dt_s) and dt_s >= 0 and math.isfinite(now_s)):
+            raise InvalidInputError(f"dt_s must be finite >= 0 and now_s finite, got {dt_s!r}, {now_s!r}")
+        vel = None
+        if ref_vel_mm_s is not None:
+            vel = np.asarray(ref_vel_mm_s, float).reshape(-1)
+            if vel.shape != (3,) or not np.all(np.isfinite(vel)):
+                vel = None
+        psi_d, h_d = self._ff(ref)
+        u_d = psi_to_u(psi_d)
+        lead = c.lead
+        if lead > 0 and vel is not None and np.any(vel):
+            psi_a, h_a = self._ff(ref + vel * lead)
+            u_ff, h_ff = psi_to_u(psi_a), h_a
+        else:
+            u_ff, h_ff = u_d, h_d
+        if self._seed is not None:  # first tick after reset: continue from the actual state
+            if c.mode == "closed":
+                self._du = self._seed[0] - u_ff
+                self._dh = self._seed[1] - h_ff
+            self._seed = None
+
+        age = self._age(state)
+        degraded = "ok" if age <= c.max_age_hold_s else ("hold" if age <= c.max_age_pause_s else "pause")
+        err_mm = np.zeros(3)
+        e_u = np.zeros(4)
+        kp = np.broadcast_to(np.atleast_1d(np.asarray(c.kp, float)), (4,))
+        if c.mode == "closed" and degraded == "ok":
+            tips = state.seg_tips_mm
+            err_mm = ref - tips[-1]
+            psi_c = measured_config(g, tips, self._last_h)
+            e_u = u_d - psi_to_u(psi_c)
+            du_old = self._du.copy()
+            if c.law == "paper":
+                self._du = self._du + c.gain_per_dt(kp, dt_s) * e_u
+                self._dh = self._dh + float(c.gain_per_dt(c.kz, dt_s)) * float(err_mm[2])
+            else:
+                y = np.concatenate([tips[-1], tangent_xy_from_config(g, psi_c)])
+                e_y = np.concatenate([ref, [0.0, 0.0]]) - y
+                u_now = u_ff + self._du
+                jac = self._task_jacobian(u_now, h_ff + self._dh)
+                step = np.linalg.solve(jac.T @ jac + c.damping * np.eye(5), jac.T @ e_y)
+                k = float(c.gain_per_dt(c.k_task, dt_s))
+                self._du = self._du + k * step[:4]
+                self._dh = self._dh + k * float(step[4])
+            self._bound_integrators(du_old)
+
+        if degraded == "pause" and c.mode == "closed":
+            cmd = self._last_cmd
+        else:
+            cmd = self._compose(u_ff + self._du, h_ff + self._dh)
+        # lag model for the estimator's occlusion bridging
+        if c.model_lag_s > 0:
+            a = 1.0 - math.exp(-dt_s / c.model_lag_s)
+            self._u_lag = self._u_lag + a * (psi_to_u(cmd.psi_rad) - self._u_lag)
+        else:
+            self._u_lag = psi_to_u(cmd.psi_rad)
+        self._last_cmd, self._last_h = cmd, cmd.slide_mm
+        kdiag = c.gain_per_dt(kp, 1.0 / c.reference_rate_hz)
+        v = 0.5 * float(e_u @ (kdiag * e_u))
+        psi_d_dot = np.zeros(4) if self._prev_psi_d is None or dt_s <= 0 else psi_to_u(psi_d) - psi_to_u(self._prev_psi_d)
+        vdot = float((1 - c.lambda_) * e_u @ (kdiag * psi_d_dot) - c.lambda_ * e_u @ (kdiag * kdiag * e_u))
+        self._prev_psi_d = psi_d
+        return ControlOutput(command=cmd, degraded=degraded, psi_desired=psi_d, h_desired_mm=float(h_d),
+                             error_mm=err_mm, error_psi=e_u, lyapunov_v=v, lyapunov_vdot_pred=vdot,
+                             age_s=float(age), law=c.law if c.mode == "closed" else "open")
+
+    def _age(self, state: TipState | None) -> float:
+        if state is None or not state.valid or not np.all(np.isfinite(state.seg_tips_mm)):
+            return math.inf
+        ages = [state.marker_age_s.get(m, math.inf) for m in ("seg1_tip", "seg2_tip")]
+        return float(max(ages))
+
+    def _bound_integrators(self, du_old: np.ndarray) -> None:
+        """Anti-windup: |du_k| may not grow beyond max_correction_rad (a larger seed may shrink)."""
+        c = self.config
+        for k in range(2):
+            sl = slice(2 * k, 2 * k + 2)
+            n, n_old = float(np.hypot(*self._du[sl])), float(np.hypot(*du_old[sl]))
+            if n > c.max_correction_rad and n > n_old:
+                self._du[sl] *= max(c.max_correction_rad, n_old) / n
+        self._dh = float(np.clip(self._dh, -c.max_slide_correction_mm, c.max_slide_correction_mm))
+
+    def _compose(self, u_cmd: np.ndarray, h_cmd: float) -> Command:
+        if not (np.all(np.isfinite(u_cmd)) and math.isfinite(h_cmd)):
+            self._du, self._dh = np.zeros(4), 0.0
+            return self._last_cmd  # never forward a non-finite command
+        return clamp_command(self.geometry, u_to_psi(u_cmd), h_cmd)

@@ -1,0 +1,196 @@
+"""State estimator: a constant-velocity Kalman filter per marker, with occlusion bridging.
+
+Each marker has state (p, v) in the RCM frame (mm, mm/s); the three axes share one 2x2
+covariance (isotropic noise), so the filter is a few float operations per marker. Measurements
+are taken at the frame's capture time and the output is predicted to ``now_s`` (compensates
+camera latency).
+
+Occlusion, the paper's main limitation, is bridged three ways, best first:
+1. rigid-body constraint: seg2_tip, tip_marker_1 and tip_marker_2 sit on one straight nozzle at
+   known offsets, so any two of them give the third (a pseudo-measurement);
+2. model aiding: when the caller passes ``model_points_mm`` (marker positions predicted from the
+   commanded configuration, e.g. :meth:`vertip.core.control.TipController.model_markers_mm`), the
+   filter keeps the residual measured - model; an occluded marker is the model plus its last
+   residual, so it follows the commanded motion instead of drifting straight on;
+3. otherwise the constant-velocity prediction with the velocity decaying (time constant
+   ``velocity_decay_s``), which stops it overshooting corners.
+``marker_age_s`` always reports the time since a marker was really seen by the camera.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import RobotGeometry
+from .errors import InvalidInputError
+from .plant import NOZZLE_MARKER_OFFSETS_MM
+from .tracking import tip_angle_from_markers_deg
+from .types import MARKERS, Measurement, TipState
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    accel_sigma_mm_s2: float = 400.0  # white-acceleration process noise
+    meas_sigma_mm: float = 0.6
+    pseudo_sigma_mm: float = 1.2  # rigid-body pseudo-measurements
+    gate_mm: float = 8.0  # reject innovations larger than this (+ 4 sigma) while tracking
+    velocity_decay_s: float = 0.3
+    residual_alpha: float = 0.3  # low-pass of the model residual per measurement
+
+
+class _Track:
+    __slots__ = ("p", "v", "pxx", "pxv", "pvv", "t", "seen_t", "residual")
+
+    def __init__(self) -> None:
+        self.p = None
+        self.v = np.zeros(3)
+        self.pxx, self.pxv, self.pvv = 1e4, 0.0, 1e4
+        self.t = None
+        self.seen_t = None
+        self.residual = None
+
+    def predict(self, t: float, q: float) -> None:
+        dt = t - self.t
+        if dt <= 0:
+            return
+        self.p = self.p + self.v * dt
+        pxx = self.pxx + 2 * dt * self.pxv + dt * dt * self.pvv + q * dt**4 / 4
+        pxv = self.pxv + dt * self.pvv + q * dt**3 / 2
+        pvv = self.pvv + q * dt * dt
+        self.pxx, self.pxv, self.pvv, self.t = pxx, pxv, pvv, t
+
+    def correct(self, z: np.ndarray, r: float) -> None:
+        s = self.pxx + r
+        kx, kv = self.pxx / s, self.pxv / s
+        innov = z - self.p
+        self.p = self.p + kx * innov
+        self.v = self.v + kv * innov
+        self.pxx, self.pxv, self.pvv = (1 - kx) * self.pxx, (1 - kx) * self.pxv, self.pvv - kv * self.pxv
+
+
+class TipEstimator:
+    """``update(meas | None, now_s, model_points_mm=None) -> TipState``."""
+
+    def __init__(self, geometry: RobotGeometry, *, config: EstimatorConfig | None = None,
+                 markers: tuple[str, ...] = MARKERS):
+        self.geometry = geometry
+        self.config = config or EstimatorConfig()
+        self.markers = tuple(markers)
+        self.rejected = 0
+        self.reset()
+
+    def reset(self, state: TipState | dict | None = None, now_s: float | None = None) -> None:
+        """Forget everything, or re-seed from a TipState / dict of marker positions (age 0)."""
+        self._tracks = {m: _Track() for m in self.markers}
+        self._last_theta = 0.0
+        if state is None:
+            return
+        pts = state if isinstance(state, dict) else {"seg1_tip": state.seg_tips_mm[0], "seg2_tip": state.seg_tips_mm[-1]}
+        t0 = float(now_s if now_s is not None else getattr(state, "t_s", 0.0))
+        for m, p in pts.items():
+            if m in self._tracks:
+                tr = self._tracks[m]
+                tr.p, tr.t, tr.seen_t = np.asarray(p, float).copy(), t0, t0
+                tr.pxx, tr.pxv, tr.pvv = self.config.meas_sigma_mm**2, 0.0, 100.0
+
+    # ---- helpers ------------------------------------------------------------------------
+    @staticmethod
+    def _finite_points(meas: Measurement | None) -> dict[str, np.ndarray]:
+        if meas is None:
+            return {}
+        out = {}
+        for k, v in meas.points_mm.items():
+            a = np.asarray(v, float)
+            if a.shape == (3,) and np.all(np.isfinite(a)):
+                out[k] = a
+        return out
+
+    @staticmethod
+    def _pseudo(pts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Complete the nozzle triple seg2_tip - tip_marker_1 - tip_marker_2 from any two."""
+        o1, o2 = NOZZLE_MARKER_OFFSETS_MM
+        s, m1, m2 = pts.get("seg2_tip"), pts.get("tip_marker_1"), pts.get("tip_marker_2")
+        out = {}
+        if s is None and m1 is not None and m2 is not None:
+            d = (m2 - m1) / max(np.linalg.norm(m2 - m1), 1e-9)
+            out["seg2_tip"] = m1 - o1 * d
+        elif m1 is None and s is not None and m2 is not None:
+            d = (m2 - s) / max(np.linalg.norm(m2 - s), 1e-9)
+            out["tip_marker_1"] = s + o1 * d
+        elif m2 is None and s is not None and m1 is not None:
+            d = (m1 - s) / max(np.linalg.norm(m1 - s), 1e-9)
+            out["tip_marker_2"] = s + o2 * d
+        return out
+
+    # ---- public -------------------------------------------------------------------------
+    def update(self, meas: Measurement | None, now_s: float, *,
+               model_points_mm: dict[str, np.ndarray] | None = None) -> TipState:
+        if not math.isfinite(now_s):
+            raise InvalidInputError(f"now_s must be finite, got {now_s!r}")
+        c = self.config
+        q = c.accel_sigma_mm_s2**2
+        pts = self._finite_points(meas)
+        t_meas = float(meas.t_s) if meas is not None and math.isfinite(meas.t_s) else now_s
+        pseudo = self._pseudo(pts)
+        for name, tr in self._tracks.items():
+            z, r, real = pts.get(name), c.meas_sigma_mm**2, True
+            if z is None and name in pseudo:
+                z, r, real = pseudo[name], c.pseudo_sigma_mm**2, False
+            if z is None:
+                continue
+            if tr.p is None or tr.t is None:
+                tr.p, tr.v, tr.t = z.copy(), np.zeros(3), t_meas
+                tr.pxx, tr.pxv, tr.pvv = r, 0.0, 1e4
+            else:
+                if t_meas < tr.t:  # out-of-order frame: ignore
+                    continue
+                tr.predict(t_meas, q)
+                tracking = tr.seen_t is not None and t_meas - tr.seen_t < 0.2
+                if tracking and np.linalg.norm(z - tr.p) > c.gate_mm + 4 * math.sqrt(tr.pxx + r):
+                    self.rejected += 1
+                    continue
+                tr.correct(z, r)
+            if real:
+                tr.seen_t = t_meas
+            if model_points_mm is not None and name in model_points_mm:
+                res = tr.p - np.asarray(model_points_mm[name], float)
+                tr.residual = res if tr.residual is None else tr.residual + c.residual_alpha * (res - tr.residual)
+        return self._output(now_s, model_points_mm)
+
+    def _output(self, now_s: float, model: dict[str, np.ndarray] | None) -> TipState:
+        c = self.config
+        est, vel, ages = {}, {}, {}
+        for name, tr in self._tracks.items():
+            if tr.p is None:
+                ages[name] = math.inf
+                continue
+            age = now_s - tr.seen_t if tr.seen_t is not None else math.inf
+            ages[name] = max(0.0, age)
+            dt = max(0.0, now_s - tr.t)
+            if model is not None and name in model and tr.residual is not None and age > 0.15:
+                est[name] = np.asarray(model[name], float) + tr.residual
+                vel[name] = tr.v * math.exp(-age / c.velocity_decay_s)
+            else:
+                tau = c.velocity_decay_s
+                if age < 0.1:  # normal latency compensation
+                    est[name], vel[name] = tr.p + tr.v * dt, tr.v.copy()
+                else:  # coasting: the velocity decays, so the position converges
+                    est[name] = tr.p + tr.v * tau * (1.0 - math.exp(-dt / tau))
+                    vel[name] = tr.v * math.exp(-dt / tau)
+        n = self.geometry.n_segments
+        seg_names = ("seg1_tip", "seg2_tip")[:n]
+        tips = np.array([est.get(m, np.full(3, np.nan)) for m in seg_names])
+        vels = np.array([vel.get(m, np.zeros(3)) for m in seg_names])
+        if "tip_marker_1" in est and "tip_marker_2" in est:
+            self._last_theta = tip_angle_from_markers_deg(est["tip_marker_1"], est["tip_marker_2"])
+        valid = all(self._tracks[m].p is not None for m in self.markers) and bool(np.all(np.isfinite(tips)))
+        if not valid:
+            tips = np.nan_to_num(tips, nan=0.0)
+        return TipState(t_s=now_s, seg_tips_mm=tips, seg_tip_vel_mm_s=vels, tip_angle_deg=self._last_theta,
+                        marker_age_s=ages, valid=valid)
+
+    def markers_mm(self) -> dict[str, np.ndarray]:
+        """Last filtered position of every marker (at its own filter time)."""
+        return {m: tr.p.copy() for m, tr in self._tracks.items() if tr.p is not None}

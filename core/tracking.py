@@ -1,0 +1,186 @@
+"""Colour-marker tracker on RGB-D frames (real D435 or simulated), Section IV-A.
+
+Per colour group: HSV threshold inside a region of interest around the previous pixel position
+(full frame when lost), connected components, sub-pixel centroid (first moments of the blob),
+robust depth, deprojection with the intrinsics, transform to the RCM frame with H (camera_to_rcm).
+
+Markers are spheres/beads of known radius r. The depth camera sees their surface, so each blob
+pixel i at normalised distance s_i = |uv_i - uv_c| / R_px from the centroid gives its own estimate
+of the centre depth  D_i = z_i + r sqrt(1 - s_i^2);  the median of D_i is robust to holes, speckle
+and partial occlusion by the tube (a single pixel or a plain median would sit ~0.7 r too near).
+
+Colours (OpenCV HSV, H in 0..180): seg1_tip green H 50-80, seg2_tip magenta H 140-165, tip
+markers blue H 103-127 (two blobs: tip_marker_1 is the one nearer seg2_tip, the proximal one).
+Θ = angle between marker_1 -> marker_2 and +z (Section IV-A): :func:`tip_angle_from_markers_deg`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import InvalidInputError
+from .types import Frame, Intrinsics, Measurement
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    rgb: tuple[int, int, int]  # nominal colour (the simulator paints with it)
+    hsv_lo: tuple[int, int, int]
+    hsv_hi: tuple[int, int, int]
+    radius_mm: float
+    group: str  # markers sharing a colour share a group
+
+
+DEFAULT_MARKER_SPECS: dict[str, MarkerSpec] = {
+    "seg1_tip": MarkerSpec((30, 190, 60), (50, 110, 50), (80, 255, 255), 5.5, "green"),
+    "seg2_tip": MarkerSpec((200, 40, 190), (140, 110, 50), (165, 255, 255), 5.5, "magenta"),
+    "tip_marker_1": MarkerSpec((30, 60, 210), (103, 110, 50), (127, 255, 255), 3.5, "blue"),
+    "tip_marker_2": MarkerSpec((30, 60, 210), (103, 110, 50), (127, 255, 255), 3.5, "blue"),
+}
+
+
+def tip_angle_from_markers_deg(p1_mm: np.ndarray, p2_mm: np.ndarray) -> float:
+    """Θ = atan2(|d|_xy, d_z) with d = marker_2 - marker_1 (RCM frame, +z toward the surface)."""
+    d = np.asarray(p2_mm, float) - np.asarray(p1_mm, float)
+    return float(np.degrees(math.atan2(math.hypot(d[0], d[1]), d[2])))
+
+
+def _check_h(h: np.ndarray) -> np.ndarray:
+    h = np.asarray(h, dtype=float)
+    if h.shape != (4, 4) or not np.all(np.isfinite(h)):
+        raise InvalidInputError("camera_to_rcm must be a finite 4x4 homogeneous matrix")
+    if not np.allclose(h[:3, :3] @ h[:3, :3].T, np.eye(3), atol=1e-3) or not np.allclose(h[3], (0, 0, 0, 1)):
+        raise InvalidInputError("camera_to_rcm rotation must be orthonormal with last row (0,0,0,1)")
+    return h
+
+
+class MarkerTracker:
+    """Stateful only in its ROI memory (previous pixel position per marker); otherwise pure."""
+
+    def __init__(self, camera_to_rcm: np.ndarray, *, intrinsics: Intrinsics | None = None,
+                 specs: dict[str, MarkerSpec] | None = None, roi_margin_px: int = 36, min_area_px: int = 6,
+                 min_depth_px: int = 5, depth_range_mm: tuple[float, float] = (100.0, 1500.0)):
+        self.camera_to_rcm = _check_h(camera_to_rcm)
+        self.intrinsics = intrinsics
+        self.specs = dict(specs or DEFAULT_MARKER_SPECS)
+        self.roi_margin_px = int(roi_margin_px)
+        self.min_area_px = int(min_area_px)
+        self.min_depth_px = int(min_depth_px)
+        self.depth_range_mm = depth_range_mm
+        self._groups: dict[str, list[str]] = {}
+        for name, spec in self.specs.items():
+            self._groups.setdefault(spec.group, []).append(name)
+        self._prev_uv: dict[str, np.ndarray] = {}
+        self._prev_r_px: dict[str, float] = {}
+
+    def reset(self) -> None:
+        self._prev_uv.clear()
+        self._prev_r_px.clear()
+
+    # ---- helpers ------------------------------------------------------------------------
+    def _roi(self, names: list[str], w: int, h: int) -> tuple[int, int, int, int]:
+        if not all(n in self._prev_uv for n in names):
+            return 0, 0, w, h
+        uv = np.array([self._prev_uv[n] for n in names])
+        m = self.roi_margin_px + max(self._prev_r_px.get(n, 10.0) for n in names) * 2
+        x0, y0 = np.floor(uv.min(axis=0) - m).astype(int)
+        x1, y1 = np.ceil(uv.max(axis=0) + m).astype(int)
+        return max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+
+    def _centre(self, depth_roi: np.ndarray, labels: np.ndarray, idx: int, stat: np.ndarray, uv: np.ndarray,
+                x0: int, y0: int, spec: MarkerSpec, k: Intrinsics) -> np.ndarray | None:
+        bx, by, bw, bh = stat[:4]
+        sub_l = labels[by:by + bh, bx:bx + bw] == idx
+        sub_z = depth_roi[by:by + bh, bx:bx + bw]
+        vv, uu = np.nonzero(sub_l)
+        z = sub_z[vv, uu]
+        ok = np.isfinite(z) & (z > self.depth_range_mm[0]) & (z < self.depth_range_mm[1])
+        if int(ok.sum()) < self.min_depth_px:
+            return None
+        z = z[ok].astype(float)
+        d0 = float(np.median(z)) + 0.7 * spec.radius_mm
+        r_px = k.fx * spec.radius_mm / d0
+        du = uu[ok] + bx + x0 - uv[0]
+        dv = vv[ok] + by + y0 - uv[1]
+        s2 = np.minimum((du * du + dv * dv) / (r_px * r_px), 1.0)
+        d = float(np.median(z + spec.radius_mm * np.sqrt(1.0 - s2)))
+        return np.array([d * (uv[0] - k.cx) / k.fx, d * (uv[1] - k.cy) / k.fy, d])
+
+    # ---- public -------------------------------------------------------------------------
+    def track(self, frame: Frame) -> Measurement:
+        k = self.intrinsics or frame.intrinsics
+        rgb, depth = frame.color_rgb, frame.depth_mm
+        if rgb is None or rgb.ndim != 3 or depth is None:
+            return Measurement(t_s=frame.t_s, points_mm={}, pixel_uv={})
+        h_img, w_img = rgb.shape[:2]
+        rot, trans = self.camera_to_rcm[:3, :3], self.camera_to_rcm[:3, 3]
+        points: dict[str, np.ndarray] = {}
+        pixels: dict[str, np.ndarray] = {}
+        full_hsv: list[np.ndarray] = []  # converted once per frame, only if some group is lost
+
+        def hsv_full() -> np.ndarray:
+            if not full_hsv:
+                full_hsv.append(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV))
+            return full_hsv[0]
+
+        for group, names in sorted(self._groups.items(), key=lambda g: len(g[1])):
+            spec = self.specs[names[0]]
+            x0, y0, x1, y1 = self._roi(names, w_img, h_img)
+            full = (x1 - x0) * (y1 - y0) >= w_img * h_img
+            found = self._find(rgb, depth, x0, y0, x1, y1, spec, len(names), k, hsv_full() if full else None)
+            if len(found) < len(names) and not full:  # lost: search everywhere
+                found = self._find(rgb, depth, 0, 0, w_img, h_img, spec, len(names), k, hsv_full())
+            cand = [(uv, rot @ pc + trans, r) for uv, pc, r in found]
+            if len(names) == 1:
+                assign = {names[0]: cand[0]} if cand else {}
+            else:
+                assign = self._assign_pair(names, cand, points)
+            for n in names:
+                if n in assign:
+                    uv, p, r = assign[n]
+                    points[n], pixels[n] = p, uv
+                    self._prev_uv[n], self._prev_r_px[n] = uv, r
+                else:
+                    self._prev_uv.pop(n, None)
+        return Measurement(t_s=frame.t_s, points_mm=points, pixel_uv=pixels)
+
+    def _find(self, rgb, depth, x0, y0, x1, y1, spec: MarkerSpec, count: int, k: Intrinsics, hsv=None):
+        roi = rgb[y0:y1, x0:x1]
+        if roi.size == 0:
+            return []
+        hsv = cv2.cvtColor(roi, cv2.COLOR_RGB2HSV) if hsv is None else hsv
+        mask = cv2.inRange(hsv, spec.hsv_lo, spec.hsv_hi)
+        n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n <= 1:
+            return []
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        order = np.argsort(-areas)[:count] + 1
+        out = []
+        droi = depth[y0:y1, x0:x1]
+        for i in order:
+            if stats[i, cv2.CC_STAT_AREA] < self.min_area_px:
+                continue
+            uv = cents[i] + (x0, y0)
+            pc = self._centre(droi, labels, i, stats[i], uv, x0, y0, spec, k)
+            if pc is not None:
+                out.append((uv, pc, k.fx * spec.radius_mm / pc[2]))
+        return out
+
+    def _assign_pair(self, names, cand, points):
+        """Two same-colour blobs: the proximal one (names[0]) is nearer seg2_tip (else smaller z)."""
+        if len(cand) < 2:
+            if len(cand) == 1 and all(n in self._prev_uv for n in names):
+                uv = cand[0][0]
+                dists = [np.linalg.norm(uv - self._prev_uv[n]) for n in names]
+                return {names[int(np.argmin(dists))]: cand[0]}
+            return {}
+        ref = points.get("seg2_tip")
+        if ref is not None:
+            key = [np.linalg.norm(c[1] - ref) for c in cand]
+        else:
+            key = [c[1][2] for c in cand]
+        first = int(np.argmin(key))
+        return {names[0]: cand[first], names[1]: cand[1 - first]}

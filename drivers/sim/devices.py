@@ -1,0 +1,265 @@
+"""Sim drivers implementing drivers/interfaces.py over a shared SimWorld.
+
+They raise the same typed errors as the real backends: CommunicationError for timeouts and
+silent servos, DeviceError for faults/alarms and use before open(), InvalidInputError for NaN.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from vertip.core.errors import CommunicationError, DeviceError, InvalidInputError
+from vertip.core.types import D435_640x480, Frame, Intrinsics
+from vertip.drivers.interfaces import CableReading, SlideState
+
+from .render import SceneRenderer
+from .world import SimWorld
+
+
+class _Device:
+    def __init__(self, world: SimWorld):
+        self._w = world
+        self._open = False
+
+    def _check(self, what: str) -> None:
+        if not self._open:
+            raise DeviceError(f"sim {what} is not open")
+
+    def open(self) -> None:
+        self._open = True
+
+
+class SimCableActuators(_Device):
+    """Six XM430 channels on spools. Positions are cable displacements (mm, + = released)."""
+
+    def __init__(self, world: SimWorld, *, travel_mm: float | None = None):
+        super().__init__(world)
+        self.n_channels = world.geometry.n_cables
+        self.travel_mm = float(travel_mm if travel_mm is not None else world.geometry.cable_travel_mm)
+        self.timeouts = 0
+        self._last_read: tuple[float, np.ndarray] | None = None
+
+    def _bus(self) -> None:
+        self._check("cable actuators")
+        w = self._w
+        if w.faults.take_timeout():
+            self.timeouts += 1
+            raise CommunicationError("sim servo bus: read timeout (no status packet)")
+        if w.faults.lost_servos:
+            ch = sorted(w.faults.lost_servos)
+            raise CommunicationError(f"sim servo bus: channel(s) {ch} not responding")
+
+    def close(self) -> None:
+        with self._w.lock:
+            self._w.advance()
+            self._w.torque_on = False
+            self._open = False
+
+    def set_torque(self, on: bool) -> None:
+        with self._w.lock:
+            self._w.advance()
+            self._bus()
+            self._w.torque_on = bool(on)
+
+    def write_displacements(self, q_mm: np.ndarray) -> np.ndarray:
+        q = np.asarray(q_mm, dtype=float)
+        if q.shape != (self.n_channels,):
+            raise InvalidInputError(f"q_mm must have shape ({self.n_channels},), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise InvalidInputError("q_mm contains NaN or infinity; nothing was sent")
+        sent = np.clip(q, -self.travel_mm, self.travel_mm)
+        step = self._w.plant.params.mm_per_tick if hasattr(self._w.plant, "params") else 0.0
+        if step > 0:
+            sent = np.round(sent / step) * step
+        with self._w.lock:
+            self._w.advance()
+            self._bus()
+            self._w.q_goal = sent.copy()
+        return sent
+
+    def read(self) -> CableReading:
+        with self._w.lock:
+            now = self._w.advance()
+            self._bus()
+            pos = self._w.q_held.copy()
+        vel = np.zeros_like(pos)
+        if self._last_read is not None and now > self._last_read[0]:
+            vel = (pos - self._last_read[1]) / (now - self._last_read[0])
+        self._last_read = (now, pos)
+        current = 40.0 + 35.0 * np.abs(pos) if self._w.torque_on else np.zeros_like(pos)
+        return CableReading(t_s=now, position_mm=pos, velocity_mm_s=vel, current_ma=current,
+                            temperature_c=np.full_like(pos, 36.0), hardware_error=(0,) * self.n_channels,
+                            torque_on=self._w.torque_on)
+
+
+class SimSlide(_Device):
+    """GRBL-like insertion slide: homing required, soft travel limits, feed-rate bound."""
+
+    def __init__(self, world: SimWorld, *, max_feed_mm_s: float = 30.0, homing_feed_mm_s: float = 15.0):
+        super().__init__(world)
+        g = world.geometry
+        self.travel_mm = (g.slide_min_mm, g.slide_max_mm)
+        self.max_feed_mm_s = float(max_feed_mm_s)
+        self.homing_feed_mm_s = float(homing_feed_mm_s)
+
+    def _port(self) -> None:
+        self._check("slide")
+        if self._w.faults.take_timeout():
+            raise CommunicationError("sim slide: no 'ok' from GRBL within timeout")
+
+    def close(self) -> None:
+        with self._w.lock:
+            self._w.advance()
+            self._w.slide_target = self._w.slide_pos
+            self._open = False
+
+    def home(self) -> None:
+        with self._w.lock:
+            self._w.advance()
+            self._port()
+            w = self._w
+            w.slide_hold = False
+            w.slide_homing = True
+            w.slide_homed = False
+            w.slide_target = self.travel_mm[0]
+            w.slide_feed = self.homing_feed_mm_s
+
+    def move_to(self, h_mm: float, feed_mm_s: float) -> float:
+        h, f = float(h_mm), float(feed_mm_s)
+        if not (math.isfinite(h) and math.isfinite(f)) or f <= 0:
+            raise InvalidInputError(f"move_to needs finite h and feed > 0, got h={h_mm!r}, feed={feed_mm_s!r}")
+        with self._w.lock:
+            self._w.advance()
+            self._port()
+            w = self._w
+            if not w.slide_homed:
+                raise DeviceError("sim slide: not homed (alarm: homing required)")
+            if w.slide_hold:
+                raise DeviceError("sim slide: in feed hold; reset() first")
+            target = min(max(h, self.travel_mm[0]), self.travel_mm[1])
+            w.slide_target = target
+            w.slide_feed = min(f, self.max_feed_mm_s)
+            return target
+
+    def feed_hold(self) -> None:
+        with self._w.lock:
+            self._w.advance()
+            self._w.slide_hold = True
+            self._w.slide_target = self._w.slide_pos
+
+    def reset(self) -> None:
+        with self._w.lock:
+            self._w.advance()
+            self._port()
+            self._w.slide_hold = False
+            self._w.slide_target = self._w.slide_pos
+
+    def state(self) -> SlideState:
+        with self._w.lock:
+            now = self._w.advance()
+            w = self._w
+            if w.slide_homing:
+                status = "homing"
+            elif not w.slide_homed:
+                status = "unhomed"
+            elif w.slide_hold:
+                status = "hold"
+            elif abs(w.slide_target - w.slide_pos) > 1e-6:
+                status = "moving"
+            else:
+                status = "idle"
+            return SlideState(t_s=now, position_mm=w.slide_pos, status=status, homed=w.slide_homed)
+
+
+class SimPump(_Device):
+    def close(self) -> None:
+        self._w.pump_on = False
+        self._open = False
+
+    def set(self, on: bool) -> None:
+        self._check("pump")
+        self._w.pump_on = bool(on)
+
+    def is_on(self) -> bool:
+        return self._w.pump_on
+
+
+class SimCamera(_Device):
+    """Eye-to-hand RGB-D camera. Frame n is captured at t0 + n/fps and delivered ``latency_s`` later;
+    a deterministic fraction ``drop_rate`` of frames never arrives. Renders lazily and caches."""
+
+    def __init__(self, world: SimWorld, renderer: SceneRenderer, *, latency_s: float = 0.03,
+                 drop_rate: float = 0.0):
+        super().__init__(world)
+        self.renderer = renderer
+        self.intrinsics: Intrinsics = renderer.intrinsics
+        self.latency_s = float(latency_s)
+        self.drop_rate = float(drop_rate)
+        self._cache: Frame | None = None
+
+    def close(self) -> None:
+        self._open = False
+
+    def _dropped(self, n: int) -> bool:
+        if self.drop_rate <= 0 or n == 0:
+            return False
+        return np.random.default_rng([self._w.seed, 7, n]).random() < self.drop_rate
+
+    def latest(self) -> Frame | None:
+        if not self._open:
+            return None
+        w = self._w
+        with w.lock:
+            now = w.advance()
+            t_cap = now - self.latency_s
+            if w.faults.camera_stopped_at is not None:
+                t_cap = min(t_cap, w.faults.camera_stopped_at - self.latency_s)
+            n = math.floor((t_cap - w.t0) * w.fps + 1e-9)
+            while n > 0 and (self._dropped(n) or n not in w.snapshots):
+                n -= 1
+            if n < 0 or n not in w.snapshots:
+                return self._cache
+            if self._cache is not None and self._cache.seq >= n:
+                return self._cache
+            state = w.snapshots[n]
+            t_frame = w.frame_time(n)
+            hidden = w.faults.hidden_at(t_frame)
+            nan = w.faults.nan_at(t_frame)
+        rgb, depth = self.renderer.render(state, np.random.default_rng([w.seed, 11, n]), hidden=hidden, nan_depth=nan)
+        self._cache = Frame(t_s=t_frame, seq=n, color_rgb=rgb, depth_mm=depth, intrinsics=self.intrinsics)
+        return self._cache
+
+
+class SimEndoscope(_Device):
+    """Colour-only top view of the work plane. ``overlay(rgb, tip_mm, t_s)`` is the suction-pool hook."""
+
+    def __init__(self, world: SimWorld, *, intrinsics: Intrinsics = D435_640x480, mm_per_px: float = 0.25):
+        super().__init__(world)
+        self.intrinsics = intrinsics
+        self.mm_per_px = mm_per_px
+        self.overlay: Callable[[np.ndarray, np.ndarray, float], None] | None = None
+        self._seq = 0
+
+    def close(self) -> None:
+        self._open = False
+
+    def latest(self) -> Frame | None:
+        if not self._open:
+            return None
+        import cv2
+
+        with self._w.lock:
+            now = self._w.advance()
+            tip = self._w.plant.state.seg_tips_mm[-1].copy()
+        k = self.intrinsics
+        rgb = np.empty((k.height, k.width, 3), np.uint8)
+        rgb[:] = (176, 120, 110)
+        if self.overlay is not None:
+            self.overlay(rgb, tip, now)
+        u = int(round(k.cx + tip[0] / self.mm_per_px))
+        v = int(round(k.cy + tip[1] / self.mm_per_px))
+        cv2.circle(rgb, (u, v), 14, (200, 200, 205), -1)
+        self._seq += 1
+        return Frame(t_s=now, seq=self._seq, color_rgb=rgb, depth_mm=None, intrinsics=k)

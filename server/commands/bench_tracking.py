@@ -1,0 +1,186 @@
+"""Tracking benchmark: Table I and Table II in the simulated `paper` scenario, open vs closed loop.
+
+Runs the whole tick on rendered RGB-D frames (camera -> MarkerTracker -> TipEstimator ->
+TipController -> sim drivers) with a manual clock, faster than real time. Ground truth comes from
+the plant; "camera" numbers are what the tracker+estimator saw, like the paper's tables (which are
+hardware values and are printed beside ours, marked as such).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+
+from vertip.core.config import DEFAULT_GEOMETRY, RobotGeometry
+from vertip.core.control import ControllerConfig, TipController
+from vertip.core.estimation import TipEstimator
+from vertip.core.metrics import PAPER_TABLE_I, PAPER_TABLE_II, rmse_table
+from vertip.core.tracking import MarkerTracker, tip_angle_from_markers_deg
+from vertip.core.trajectories import PAPER_DURATIONS_S, Trajectory, make_trajectory
+from vertip.drivers.sim import make_sim_rig
+
+TABLE_I = ("oval", "square", "eight", "heart", "polytechnic")
+TABLE_II_S = (22.45, 14.95, 11.25)
+
+
+class ManualClock:
+    def __init__(self, t0: float = 0.0):
+        self.t = t0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def settle_to_start(rig, ctrl: TipController, traj: Trajectory, clock: ManualClock, settle_s: float = 2.0) -> None:
+    """Open-loop move to the first node and let the body settle (the paper starts each trial there)."""
+    out = ctrl.update(traj.points_mm[0], None, None, clock.t, 0.05)
+    rig.actuators.write_displacements(out.command.cables_mm)
+    rig.slide.move_to(out.command.slide_mm, 30.0)
+    clock.t += settle_s
+    rig.world.advance()
+
+
+def run_trial(trajectory: Trajectory, *, mode: str = "closed", law: str = "improved", seed: int = 0,
+              scenario: str = "paper", geometry: RobotGeometry = DEFAULT_GEOMETRY,
+              controller: ControllerConfig | None = None, occlusions: tuple = (), time_ticks: bool = False) -> dict:
+    clock = ManualClock()
+    rig = make_sim_rig(geometry, scenario=scenario, seed=seed, clock=clock, with_endoscope=False)
+    rig.open_all()
+    rig.actuators.set_torque(True)
+    rig.slide.home()
+    clock.t = 6.0
+    cfg = controller or ControllerConfig(mode=mode, law=law)
+    ctrl = TipController(geometry, cfg)
+    tracker = MarkerTracker(rig.camera_to_rcm, intrinsics=rig.camera.intrinsics)
+    est = TipEstimator(geometry)
+    ctrl_open = TipController(geometry, ControllerConfig(mode="open"))
+    settle_to_start(rig, ctrl_open, trajectory, clock)
+    ctrl.reset(ctrl_open.last_command.psi_rad, ctrl_open.last_command.slide_mm)
+    dt = 1.0 / trajectory.rate_hz
+    pts = trajectory.points_mm
+    vel = np.gradient(pts, dt, axis=0) if len(pts) > 1 else np.zeros_like(pts)
+    t_start = clock.t
+    gt_tip, gt_theta, cam_tip, cam_theta, tick_s, degraded = [], [], [], [], [], []
+    last_seq = -1
+    for k in range(len(pts)):
+        now = t_start + k * dt
+        clock.t = now
+        for (marker, at_s, dur_s) in occlusions:
+            if abs(now - t_start - at_s) < dt / 2:
+                rig.faults.occlude(marker, dur_s)
+        gt = rig.ground_truth()
+        frame = rig.camera.latest()
+        t0 = time.perf_counter()
+        meas = None
+        if frame is not None and frame.seq != last_seq:
+            meas = tracker.track(frame)
+            last_seq = frame.seq
+        state = est.update(meas, now, model_points_mm=ctrl.model_markers_mm())
+        out = ctrl.update(pts[k], vel[k], state, now, dt)
+        tick_s.append(time.perf_counter() - t0)
+        rig.actuators.write_displacements(out.command.cables_mm)
+        rig.slide.move_to(out.command.slide_mm, 30.0)
+        gt_tip.append(gt["tip_mm"])
+        gt_theta.append(gt["tip_angle_deg"])
+        cam_tip.append(state.tip_mm.copy())
+        cam_theta.append(state.tip_angle_deg)
+        degraded.append(out.degraded)
+    # finishing time: last node time plus the time to come within 1 mm of the final node
+    finish = (len(pts) - 1) * dt
+    for j in range(40):
+        clock.t = t_start + finish + j * dt
+        if np.linalg.norm(rig.ground_truth()["tip_mm"] - pts[-1]) < 1.0:
+            break
+        out = ctrl.update(pts[-1], np.zeros(3), est.update(None, clock.t), clock.t, dt)
+    finish_s = finish + j * dt
+    return {"gt_tip": np.array(gt_tip), "gt_theta": np.array(gt_theta), "cam_tip": np.array(cam_tip),
+            "cam_theta": np.array(cam_theta), "tick_s": np.array(tick_s), "finish_s": finish_s,
+            "degraded": degraded, "desired": pts}
+
+
+def _row(name: str, duration_s: float, mode: str, law: str, seeds, geometry) -> dict:
+    traj = make_trajectory(name, geometry, duration_s=duration_s)
+    runs = [run_trial(traj, mode=mode, law=law, seed=s, geometry=geometry) for s in seeds]
+    des = np.stack([r["desired"] for r in runs])
+    gt = rmse_table(des, np.stack([r["gt_tip"] for r in runs]), np.stack([r["gt_theta"] for r in runs]))
+    cam = rmse_table(des, np.stack([r["cam_tip"] for r in runs]), np.stack([r["cam_theta"] for r in runs]))
+    ticks = np.concatenate([r["tick_s"] for r in runs]) * 1e3
+    return {"trajectory": name, "duration_s": duration_s, "mode": mode, "law": law if mode == "closed" else "open",
+            "trials": len(seeds), "ground_truth": gt, "camera": cam,
+            "finish_s": float(np.mean([r["finish_s"] for r in runs])),
+            "tick_ms": ticks, "degraded_ticks": int(sum(d != "ok" for r in runs for d in r["degraded"]))}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="1 trial, 2 rows (CI smoke)")
+    parser.add_argument("--trials", type=int, default=4)
+    parser.add_argument("--law", choices=("improved", "paper", "both"), default="both")
+    parser.add_argument("--workers", type=int, default=2)
+
+
+def _job(spec):
+    return _row(*spec)
+
+
+def run(args) -> dict:
+    geometry = DEFAULT_GEOMETRY
+    quick = bool(getattr(args, "quick", False))
+    trials = 1 if quick else int(getattr(args, "trials", 4))
+    law_arg = getattr(args, "law", "both")
+    laws = ("improved", "paper") if law_arg == "both" else (law_arg,)
+    seeds = tuple(range(trials))
+    rows1 = ("oval", "square") if quick else TABLE_I
+    rows2 = (11.25,) if quick else TABLE_II_S
+    specs = []
+    for name in rows1:
+        for mode, law in [("open", "open")] + [("closed", l) for l in laws]:
+            specs.append((name, PAPER_DURATIONS_S[name], mode, law, seeds, geometry))
+    for dur in rows2:
+        for mode, law in [("open", "open")] + [("closed", l) for l in laws]:
+            specs.append(("star", dur, mode, law, seeds, geometry))
+    t0 = time.perf_counter()
+    workers = max(1, int(getattr(args, "workers", 2)))
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as ex:
+            rows = list(ex.map(_job, specs))
+    else:
+        rows = [_job(s) for s in specs]
+    ticks = np.concatenate([r.pop("tick_ms") for r in rows])
+    for r in rows:
+        if r["trajectory"] == "star":
+            r["hardware_paper"] = dict(PAPER_TABLE_II[r["duration_s"]], source="hardware (paper Table II)")
+        else:
+            r["hardware_paper"] = dict(PAPER_TABLE_I[r["trajectory"]], source="hardware (paper Table I)")
+    summary = _summary(rows, laws)
+    summary["tick_ms"] = {"p50": float(np.percentile(ticks, 50)), "p99": float(np.percentile(ticks, 99)),
+                          "max": float(ticks.max()), "n": int(ticks.size),
+                          "what": "tracker + estimator + controller on a 640x480 RGB-D frame"}
+    summary["wall_s"] = time.perf_counter() - t0
+    return {"scenario": "paper", "quick": quick, "trials": trials, "summary": summary, "rows": rows}
+
+
+def _summary(rows, laws) -> dict:
+    out = {}
+    default_law = laws[0]
+    worst = {}
+    ratios = []
+    for r in rows:
+        key = (r["trajectory"], r["duration_s"])
+        if r["mode"] == "open":
+            worst.setdefault(key, {})["open"] = r["ground_truth"]
+        else:
+            worst.setdefault(key, {})[r["law"]] = r["ground_truth"]
+    for key, d in worst.items():
+        if "open" in d and default_law in d:
+            ratios.append(d["open"]["norm_mm"] / max(d[default_law]["norm_mm"], 1e-9))
+    closed = [d[default_law] for d in worst.values() if default_law in d]
+    out["default_law"] = default_law
+    out["closed_max_norm_mm"] = max(c["norm_mm"] for c in closed)
+    out["closed_max_theta_deg"] = max(c["theta_deg"] for c in closed)
+    out["min_open_over_closed"] = min(ratios) if ratios else None
+    out["targets"] = {"norm_le_1mm": out["closed_max_norm_mm"] <= 1.0, "theta_le_1deg": out["closed_max_theta_deg"] <= 1.0,
+                      "closed_3x_better": (min(ratios) >= 3.0) if ratios else False}
+    return out
