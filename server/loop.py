@@ -224,7 +224,11 @@ class ControlLoop:
             except Exception as exc:
                 self._fault_or_note("tracker", f"{type(exc).__name__}: {exc}")
         try:
-            ts = self.pipe.estimator.update(meas, now)
+            model = getattr(self.controller, "model_markers_mm", None)
+            if model is not None and self.state in (State.READY, State.RUNNING, State.PAUSED):
+                ts = self.pipe.estimator.update(meas, now, model_points_mm=model())
+            else:
+                ts = self.pipe.estimator.update(meas, now)
             if ts is not None and not np.all(np.isfinite(np.asarray(ts.seg_tips_mm))):
                 raise StaleDataError("estimator produced non-finite tip positions")
             self.tip_state = ts
@@ -461,7 +465,7 @@ class ControlLoop:
             j["ref"] = j["target"].copy() if n <= step else j["ref"] + d * (step / n)
             vel = np.zeros(3) if n <= step else d / n * j["speed"]
             desired, out = j["ref"], self._control(j["ref"], vel, now, dt)
-            if n <= step and out is not None and float(out.error_mm) < 0.5:
+            if n <= step and out is not None and float(np.linalg.norm(out.error_mm)) < 0.5:
                 self.jog = None
         elif st == State.RUNNING and self.run is not None:
             desired, out = self._run_step(now, dt)

@@ -88,10 +88,14 @@ def workspace_points(geometry: RobotGeometry, n_planes: int = 24, n_ring: int = 
 class Scene:
     def __init__(self, geometry: RobotGeometry, *, host: str = "127.0.0.1", port: int = 0, max_hz: float = 30.0,
                  camera_to_rcm: np.ndarray | None = None):
+        import contextlib
+        import io
+
         import viser
 
         self.geometry = geometry
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner; serve prints one URL
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
         self.url = f"http://{host}:{self.port}"
         s = self.server.scene
@@ -221,7 +225,11 @@ class Scene:
         self._stop = True
         self._wake.set()
         self._thread.join(1.0)
+        import contextlib
+        import io
+
         try:
-            self.server.stop()
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.server.stop()
         except Exception:
             pass

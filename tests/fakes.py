@@ -180,7 +180,7 @@ class FakeEstimator:
         self.g, self.last = g, {}
         self.seen = {}
 
-    def update(self, meas, now_s):
+    def update(self, meas, now_s, **_):
         if meas is not None:
             for k, p in meas.points_mm.items():
                 self.last[k], self.seen[k] = np.asarray(p, float), now_s

@@ -20,8 +20,8 @@ async def health(c: AppContext = Depends(ctx)):
     return {"ok": True, "version": software_version(), "mode": c.loop.rig.mode, "state": c.loop.state.value}
 
 
-def full_status(c: AppContext) -> dict:
-    snap = dict(c.loop.snapshot)
+def full_status(c: AppContext, snap: dict | None = None) -> dict:
+    snap = dict(snap if snap is not None else c.loop.snapshot)
     snap["loop"] = c.loop.loop_stats()
     snap["control"] = {"holder": c.lease.holder(), "lease_s": c.lease.lease_s}
     snap["viser_url"] = c.viser_url
@@ -35,8 +35,7 @@ async def status(c: AppContext = Depends(ctx)):
 
 
 async def _do(c: AppContext, req: Req, payload=None) -> dict:
-    await c.loop.request(req, payload)
-    return full_status(c)
+    return full_status(c, await c.loop.request(req, payload))
 
 
 @router.post("/enable")

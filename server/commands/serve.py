@@ -1,0 +1,76 @@
+"""`vertip serve`: the console on the simulated robot (default) or the real rig (--hardware)."""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import sys
+from pathlib import Path
+
+from vertip.server.config import ServerConfig
+
+
+def add_server_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="bind address (beyond localhost needs --token)")
+    p.add_argument("--port", type=int, default=8000, help="HTTP port (0 = any free port)")
+    p.add_argument("--token", default=None, help="operator token (default: a random one, printed in the URL)")
+    p.add_argument("--rate-hz", type=float, default=20.0, help="control loop rate (default 20, the camera's)")
+    p.add_argument("--recordings", default="recordings", help="folder for session recordings")
+    p.add_argument("--scenario", default="paper", help="simulator scenario")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--hardware", default=None, metavar="FILE", help="run the real rig described by this TOML")
+    p.add_argument("--no-viser", action="store_true", help="do not start the 3-D scene server")
+    p.add_argument("--viser-port", type=int, default=0, help="viser port (0 = any free port)")
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    return ServerConfig(host=args.host, port=args.port, token=args.token, rate_hz=args.rate_hz,
+                        recordings_dir=Path(args.recordings), scenario=args.scenario, seed=args.seed,
+                        hardware=args.hardware, viser=not args.no_viser, viser_port=args.viser_port).with_token()
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="start the operator console (simulated robot unless --hardware)",
+                              description="Start the Vertip console and print the URL to open.")
+    add_server_arguments(p)
+    p.set_defaults(func=main)
+
+
+async def serve(config: ServerConfig, *, ready=None) -> None:
+    import uvicorn
+
+    from vertip.server.app import create_app
+
+    app = create_app(config)
+    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((config.host, config.port))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ws="websockets-sansio", lifespan="on"))
+    task = asyncio.create_task(server.serve(sockets=[sock]))
+    while not server.started and not task.done():
+        await asyncio.sleep(0.05)
+    if server.started:
+        host = "127.0.0.1" if config.host in ("0.0.0.0", "::") else config.host
+        url = f"http://{host}:{port}/?token={config.token}"
+        viser = app.state.ctx.viser_url
+        mode = f"hardware ({config.hardware})" if config.hardware else "simulated robot and camera"
+        print(f"Vertip console ({mode}) - open: {url}", flush=True)
+        print(f"  3-D scene (viser): {viser or 'off'}   API docs: http://{host}:{port}/docs   Ctrl-C to stop",
+              flush=True)
+        if ready is not None:
+            ready(url, port, viser)
+    await task
+
+
+def main(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    try:
+        asyncio.run(serve(config))
+    except KeyboardInterrupt:
+        pass
+    except OSError as exc:
+        print(f"vertip serve: {exc} (is port {config.port} in use? try --port 0)", file=sys.stderr)
+        return 1
+    return 0
