@@ -15,10 +15,23 @@ from pathlib import Path
 import numpy as np
 
 from vertip.drivers.dxl_registers import MA_PER_CURRENT_UNIT
-from vertip.drivers.hwconfig import HardwareConfig
+from vertip.drivers.hwconfig import DynamixelConfig, HardwareConfig
 
 from .dxl_bus import DynamixelBusEmulator, ServoModel
 from .grbl import GrblEmulator
+
+
+def bus_emulator_for(dxl: DynamixelConfig, *, taut_mm: float | None = 1.5, configured: bool = True,
+                     **servo_kw) -> DynamixelBusEmulator:
+    """A servo bus matching ``dxl``; each cable's slack ends ``taut_mm`` of pulling from tick 0."""
+    servos = []
+    for c in dxl.cables:
+        tpm = 4096.0 / (2.0 * np.pi * c.spool_radius_mm)
+        taut = None if taut_mm is None else -c.direction * taut_mm * tpm
+        servos.append(ServoModel(c.servo_id, taut_ticks=taut, pull_sign=-c.direction, **servo_kw))
+    return DynamixelBusEmulator(servos, configured=configured,
+                                current_limit_units=int(round(dxl.current_limit_ma / MA_PER_CURRENT_UNIT)),
+                                return_delay_units=dxl.return_delay_us // 2)
 
 
 class EmulatedRig:
@@ -26,13 +39,7 @@ class EmulatedRig:
         self.source_config = config
         self.actions: list[str] = []
         dxl = config.dynamixel
-        servos = []
-        for c in dxl.cables:
-            tpm = 4096.0 / (2.0 * np.pi * c.spool_radius_mm)
-            servos.append(ServoModel(c.servo_id, taut_ticks=-c.direction * taut_mm * tpm, pull_sign=-c.direction))
-        self.bus = DynamixelBusEmulator(servos, configured=True,
-                                        current_limit_units=int(round(dxl.current_limit_ma / MA_PER_CURRENT_UNIT)),
-                                        return_delay_units=dxl.return_delay_us // 2)
+        self.bus = bus_emulator_for(dxl, taut_mm=taut_mm)
         s = config.slide
         span = max(abs(s.z_from_h(s.travel_mm[0])), abs(s.z_from_h(s.travel_mm[1])))
         self.grbl = GrblEmulator(settings={102: float(s.steps_per_mm), 132: float(span)})

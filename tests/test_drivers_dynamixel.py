@@ -1,0 +1,307 @@
+"""DynamixelCables over the unmodified dynamixel-sdk against the Protocol 2.0 pty emulator."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vertip.core.config import DEFAULT_GEOMETRY
+from vertip.core.errors import CommunicationError, DeviceError, InvalidInputError
+from vertip.drivers.dxl_registers import (HandshakeError, HardwareErrorBit, Reg, ServoCommunicationError,
+                                          ServoDeviceError, ServoHardwareError, SetupError)
+from vertip.drivers.dynamixel import DynamixelCables
+from vertip.drivers.emulators.dxl_bus import DynamixelBusEmulator, ServoModel, crc16, make_packet, stuff, unstuff
+from vertip.drivers.emulators.rig import bus_emulator_for
+from vertip.drivers.hwconfig import EXAMPLE_PATH, load_hardware_config
+from vertip.drivers.interfaces import CableActuators
+
+FAULT_BOUND_S = 3.0  # generous: timeouts are ~0.1 s x 3 attempts; loaded CI machines are slow
+
+
+@pytest.fixture
+def dxl_cfg():
+    cfg = load_hardware_config(EXAMPLE_PATH, DEFAULT_GEOMETRY).dynamixel
+    return dataclasses.replace(cfg, sdk_latency_timer_ms=40, retries=2)
+
+
+@pytest.fixture
+def emu(dxl_cfg):
+    e = bus_emulator_for(dxl_cfg, taut_mm=1.5, time_constant_s=0.005).start()
+    yield e
+    e.stop()
+
+
+def _bus(dxl_cfg, emu) -> DynamixelCables:
+    return DynamixelCables(dataclasses.replace(dxl_cfg, port=emu.port), DEFAULT_GEOMETRY)
+
+
+def _settle(bus, q, n=60):
+    sent = None
+    for _ in range(n):
+        sent = bus.write_displacements(q)
+        r = bus.read()
+        time.sleep(0.002)
+    return sent, r
+
+
+def test_protocol_crc_and_stuffing_match_the_sdk():
+    import dynamixel_sdk
+    ph = dynamixel_sdk.PacketHandler(2.0)
+    data = bytes([0xFF, 0xFF, 0xFD, 0x00, 0x01, 0x07, 0x00, 0x02, 0x84, 0x00, 0x04, 0x00])
+    assert crc16(data) == ph.updateCRC(0, list(data), len(data)) == 0x151D  # e-manual example (read 132)
+    body = bytes([0x55, 0x00, 0xFF, 0xFF, 0xFD, 0x01])
+    assert stuff(body) == bytes([0x55, 0x00, 0xFF, 0xFF, 0xFD, 0xFD, 0x01])
+    assert unstuff(stuff(body)) == body
+    pkt = make_packet(3, 0x55, bytes([0xFF, 0xFF, 0xFD]), error=0)
+    assert crc16(pkt[:-2]) == pkt[-2] | pkt[-1] << 8
+
+
+def test_implements_interface(dxl_cfg):
+    assert isinstance(DynamixelCables(dxl_cfg, DEFAULT_GEOMETRY), CableActuators)
+
+
+def test_handshake_reports_missing_and_wrong_model_together(dxl_cfg):
+    servos = [ServoModel(i) for i in (1, 2, 4, 6)] + [ServoModel(5, model_number=1060)]  # 3 missing, 5 is an XL430
+    with DynamixelBusEmulator(servos) as e:
+        bus = _bus(dxl_cfg, e)
+        with pytest.raises(HandshakeError) as info:
+            bus.open()
+        problems = dict(info.value.problems)
+        assert set(problems) == {3, 5}
+        assert "no reply" in problems[3] and "1060" in problems[5]
+        assert not bus.is_open
+        assert all(v == 0 for _, v in e.torque_writes()), "torque must never be enabled before the handshake passes"
+        with pytest.raises(DeviceError):
+            bus.set_torque(True)
+
+
+def test_setup_is_verified_not_rewritten_then_configure_writes_eeprom(dxl_cfg):
+    with bus_emulator_for(dxl_cfg, configured=False) as e:  # factory defaults: mode 3, delay 500 us
+        bus = _bus(dxl_cfg, e)
+        with pytest.raises(SetupError) as info:
+            bus.open()
+        assert {sid for sid, _ in info.value.problems} == set(dxl_cfg.servo_ids)
+        assert not [ev for ev in e.events if ev[2] is not None and ev[2] < 64], "open() must not write EEPROM"
+        bus.open(check_setup=False)
+        with pytest.raises(SetupError):
+            bus.set_torque(True)
+        bus.configure()
+        assert bus.setup_problems == ()
+        for sid in dxl_cfg.servo_ids:
+            s = e.servo(sid)
+            assert s.table[Reg.OPERATING_MODE] == 5 and s.table[Reg.RETURN_DELAY_TIME] == 0
+            assert s.get(Reg.CURRENT_LIMIT, 2) == 372
+            writes = [ev for ev in e.events if ev[1] == sid]
+            first_eeprom = next(i for i, ev in enumerate(writes) if ev[2] is not None and ev[2] < 64)
+            assert any(ev[2] == Reg.TORQUE_ENABLE and ev[3] == b"\x00" for ev in writes[:first_eeprom])
+        bus.close()
+
+
+def test_torque_enable_holds_present_position_and_sets_tension_cap_first(dxl_cfg):
+    emu = bus_emulator_for(dxl_cfg, taut_mm=None).start()
+    for i, sid in enumerate(dxl_cfg.servo_ids):
+        emu.servo(sid).position_ticks = 1000.0 + 10 * i
+        emu.servo(sid).table[116:120] = (0).to_bytes(4, "little")  # stale goal far away
+    with _bus(dxl_cfg, emu) as bus:
+        bus.set_torque(True)
+        assert bus.torque_on
+        time.sleep(0.05)
+        for i, sid in enumerate(dxl_cfg.servo_ids):
+            ev = [x for x in emu.events if x[1] == sid and x[0] == "write"]
+            on = next(k for k, x in enumerate(ev) if x[2] == Reg.TORQUE_ENABLE and x[3] == b"\x01")
+            before = {x[2] for x in ev[:on]}
+            assert {Reg.GOAL_CURRENT, Reg.GOAL_POSITION} <= before
+            goal = next(x for x in reversed(ev[:on]) if x[2] == Reg.GOAL_POSITION)
+            assert int.from_bytes(goal[3], "little", signed=True) == 1000 + 10 * i
+            assert emu.servo(sid).get(Reg.GOAL_CURRENT, 2) == round(400 / 2.69)
+            assert abs(emu.servo(sid).position_ticks - (1000 + 10 * i)) < 2, "enabling torque must not move"
+    emu.stop()
+
+
+def test_tick_round_trip_and_clamping(dxl_cfg):
+    with bus_emulator_for(dxl_cfg, taut_mm=None, time_constant_s=0.005) as e, _bus(dxl_cfg, e) as bus:
+        with pytest.raises(DeviceError):
+            bus.write_displacements(np.zeros(6))  # no zero yet: never guess one
+        bus.zero_here()
+        bus.set_torque(True)
+        q = np.array([1.0, -2.0, 3.5, 0.0, -0.7, 50.0])
+        sent, r = _settle(bus, q)
+        assert sent[5] == pytest.approx(DEFAULT_GEOMETRY.cable_travel_mm, abs=0.01)  # clamped, reported
+        tick_mm = 2 * np.pi * 10.0 / 4096
+        assert np.all(np.abs(sent[:5] - q[:5]) <= tick_mm)
+        assert np.allclose(r.position_mm, sent, atol=2 * tick_mm)
+        assert r.torque_on and r.hardware_error == (0,) * 6
+        assert r.position_mm.shape == r.current_ma.shape == r.velocity_mm_s.shape == (6,)
+        n_events = len(e.events)
+        with pytest.raises(InvalidInputError):
+            bus.write_displacements(np.array([0, 0, np.nan, 0, 0, 0]))
+        with pytest.raises(InvalidInputError):
+            bus.write_displacements(np.zeros(5))
+        assert len(e.events) == n_events, "a refused command must not reach the bus"
+
+
+def test_tension_limit_and_jam_saturate_at_goal_current(dxl_cfg, emu):
+    with _bus(dxl_cfg, emu) as bus:
+        bus.zero_here()
+        bus.set_torque(True)
+        q = np.zeros(6)
+        q[0] = -10.0  # pull far past the slack point (1.5 mm): the spring loads the motor
+        sent, r = _settle(bus, q, n=120)
+        assert sent[0] == pytest.approx(-10.0, abs=0.02)
+        assert r.current_ma[0] == pytest.approx(400.0, abs=2 * 2.69)  # Goal Current caps the tension
+        assert -10.0 + 1.0 < r.position_mm[0] < -1.5  # stalled against the cable, short of the goal
+        emu.jam(4)
+        q[3] = 3.0
+        sent, r = _settle(bus, q, n=30)
+        assert abs(r.current_ma[3]) == pytest.approx(400.0, abs=2 * 2.69)
+        assert abs(r.position_mm[3]) < 0.1
+
+
+@given(q=st.lists(st.floats(-12, 12), min_size=6, max_size=6),
+       zero=st.lists(st.integers(-500_000, 500_000), min_size=6, max_size=6))
+@settings(max_examples=50, deadline=None)
+def test_mm_tick_conversion_round_trips_within_half_a_tick(q, zero):
+    cfg = load_hardware_config(EXAMPLE_PATH, DEFAULT_GEOMETRY).dynamixel
+    bus = DynamixelCables(cfg, DEFAULT_GEOMETRY)  # no I/O at construction
+    bus.set_zero_ticks(zero)
+    q = np.array(q)
+    back = bus.ticks_to_mm(bus.mm_to_ticks(q))
+    assert np.all(np.abs(back - q) <= 0.5 * 2 * np.pi * 10.0 / 4096 + 1e-12)
+
+
+# ---- faults: each one a typed error within a bound -------------------------------------------
+
+def _running(dxl_cfg, emu):
+    bus = _bus(dxl_cfg, emu)
+    bus.open()
+    bus.zero_here()
+    bus.set_torque(True)
+    bus.write_displacements(np.zeros(6))
+    bus.read()
+    return bus
+
+
+def _raises_within(exc_type, fn, bound_s=FAULT_BOUND_S):
+    t0 = time.monotonic()
+    with pytest.raises(exc_type) as info:
+        fn()
+    assert time.monotonic() - t0 < bound_s
+    return info.value
+
+
+def test_no_reply_is_a_timeout_error(dxl_cfg, emu):
+    bus = _running(dxl_cfg, emu)
+    emu.silence(True)
+    err = _raises_within(ServoCommunicationError, bus.read)
+    assert err.code == -3001 and err.servo_id in dxl_cfg.servo_ids and err.register == Reg.PRESENT_CURRENT
+    assert bus.stats["timeouts"] >= dxl_cfg.retries + 1
+    emu.silence(False)
+    bus.read()  # the bus recovers once the servos answer again
+    bus.close()
+
+
+def test_corrupt_crc_is_retried_then_reported(dxl_cfg, emu):
+    bus = _running(dxl_cfg, emu)
+    emu.corrupt_replies(1)
+    bus.read()
+    assert bus.stats["corrupt"] == 1 and bus.stats["retries"] >= 1
+    emu.corrupt_replies()
+    err = _raises_within(ServoCommunicationError, bus.read)
+    assert err.code == -3002
+    emu.corrupt_replies(0)
+    bus.close()
+
+
+@pytest.mark.parametrize("bits", [HardwareErrorBit.OVERLOAD, HardwareErrorBit.OVERHEATING])
+def test_hardware_error_is_read_from_register_70(dxl_cfg, emu, bits):
+    bus = _running(dxl_cfg, emu)
+    emu.inject_hardware_error(4, int(bits))
+    err = _raises_within(ServoHardwareError, bus.read)
+    assert (err.servo_id, err.register, err.code) == (4, Reg.HARDWARE_ERROR_STATUS, int(bits))
+    assert err.reading.hardware_error == (0, 0, 0, int(bits), 0, 0)
+    assert not bus.torque_on
+    reading = bus.read(raise_on_fault=False)
+    assert reading.hardware_error[3] == int(bits)
+    bus.reboot(4)
+    assert bus.read().hardware_error == (0,) * 6
+    bus.close()
+
+
+def test_vanished_servo_is_named(dxl_cfg, emu):
+    bus = _running(dxl_cfg, emu)
+    emu.vanish(5)
+    err = _raises_within(ServoCommunicationError, bus.read)
+    assert err.servo_id == 5
+    with pytest.raises(ServoDeviceError) as info:
+        bus.close()
+    assert [sid for sid, _ in info.value.problems] == [5]
+
+
+def test_port_disappearing_mid_run(dxl_cfg, emu):
+    bus = _running(dxl_cfg, emu)
+    emu.disconnect()
+    err = _raises_within(CommunicationError, lambda: [bus.write_displacements(np.zeros(6)), bus.read()])
+    assert isinstance(err, ServoCommunicationError)
+    _raises_within(CommunicationError, bus.read, bound_s=0.5)  # later calls fail fast
+    t0 = time.monotonic()
+    with pytest.raises(DeviceError):
+        bus.close()  # tried every servo, reports that none confirmed
+    assert time.monotonic() - t0 < FAULT_BOUND_S
+    assert not bus.is_open
+    bus.close()  # idempotent
+
+
+# ---- torque off on every exit path -----------------------------------------------------------
+
+def test_exception_inside_context_turns_torque_off(dxl_cfg, emu):
+    with pytest.raises(RuntimeError, match="controller blew up"):
+        with _bus(dxl_cfg, emu) as bus:
+            bus.zero_here()
+            bus.set_torque(True)
+            assert all(emu.servo(s).torque_on for s in dxl_cfg.servo_ids)
+            raise RuntimeError("controller blew up")
+    assert not any(emu.servo(s).torque_on for s in dxl_cfg.servo_ids)
+    assert not bus.is_open
+
+
+def test_close_tries_every_servo_even_if_one_fails(dxl_cfg, emu):
+    bus = _running(dxl_cfg, emu)
+    emu.silence(True, servo_id=1)  # first in order: the others must still be switched off
+    n = len(emu.events)
+    with pytest.raises(ServoDeviceError) as info:
+        bus.close()
+    assert [sid for sid, _ in info.value.problems] == [1]
+    confirmed = [ev[1] for ev in emu.events[n:] if ev[0] == "write" and ev[2] == Reg.TORQUE_ENABLE and ev[3] == b"\x00"]
+    assert set(confirmed) >= {2, 3, 4, 5, 6}
+    assert not any(emu.servo(s).torque_on for s in dxl_cfg.servo_ids)  # broadcast reached servo 1 too
+    bus.close()
+
+
+def test_sigint_in_a_process_turns_torque_off(dxl_cfg, emu):
+    script = textwrap.dedent(f"""
+        import dataclasses, os, signal, time
+        from vertip.core.config import DEFAULT_GEOMETRY
+        from vertip.drivers.hwconfig import EXAMPLE_PATH, load_hardware_config
+        from vertip.drivers.dynamixel import DynamixelCables
+        cfg = load_hardware_config(EXAMPLE_PATH).dynamixel
+        bus = DynamixelCables(dataclasses.replace(cfg, port={emu.port!r}, sdk_latency_timer_ms=40), DEFAULT_GEOMETRY)
+        bus.open(); bus.zero_here(); bus.set_torque(True)
+        print("torque on", flush=True)
+        os.kill(os.getpid(), signal.SIGINT)  # unhandled KeyboardInterrupt: atexit must still switch off
+        time.sleep(5)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert "torque on" in proc.stdout, proc.stderr
+    assert "KeyboardInterrupt" in proc.stderr
+    on = [v for _, v in emu.torque_writes()]
+    assert 1 in on, "the child enabled torque"
+    assert not any(emu.servo(s).torque_on for s in dxl_cfg.servo_ids)
