@@ -72,6 +72,7 @@ class ControlLoop:
         self._last_frame_at = self.t0
         self._homing_started = 0.0
         self._tick_events: list[dict[str, Any]] = []
+        self._tick_run: tuple | None = None
         self.events = collections.deque(maxlen=200)
         self.periods_ms = collections.deque(maxlen=2000)
         self.computes_ms = collections.deque(maxlen=2000)
@@ -178,6 +179,7 @@ class ControlLoop:
         dt = self.cfg.period_s
         self.tick_n += 1
         self._tick_events = []
+        self._tick_run = None
         frame = self._read_devices(now)
         self._estimate(frame, now)
         self._health(now)
@@ -559,6 +561,7 @@ class ControlLoop:
             return ref, out
         tip = None if self.tip_state is None else np.asarray(self.tip_state.tip_mm, float)
         run.log_sample(ref, tip, None if self.tip_state is None else self.tip_state.tip_angle_deg)
+        self._tick_run = (run.run_id, run.trial, "track", run.t_run_s, tip is not None)
         run.t_run_s += dt
         if run.t_run_s > spec.duration_s + 1e-9:
             if run.trial < spec.trials:
@@ -586,11 +589,17 @@ class ControlLoop:
         if desired is not None and tip is not None:
             err = float(np.linalg.norm(np.asarray(desired) - tip))
         run = self.run
+        if self._tick_run is not None:  # this tick's tracking sample (also on the tick a run ends)
+            rid, trial, phase, t_run, sample = self._tick_run
+        elif run is not None:
+            rid, trial, phase, t_run, sample = run.run_id, run.trial, run.phase, run.t_run_s, False
+        else:
+            rid = trial = phase = t_run = None
+            sample = False
         rec: dict[str, Any] = {
             "type": "tick", "tick": self.tick_n, "t_s": round(now - self.t0, 6), "wall_s": time.time(),
-            "state": self.state.value, "run_id": run.run_id if run else None,
-            "trial": run.trial if run else None, "phase": run.phase if run else None,
-            "run_t_s": round(run.t_run_s, 6) if run else None,
+            "state": self.state.value, "run_id": rid, "trial": trial, "phase": phase,
+            "run_t_s": None if t_run is None else round(t_run, 6), "sample": sample,
             "error_mm": err, "theta_deg": None if ts is None else float(ts.tip_angle_deg),
             "h_mm": None if cmd is None else float(cmd.slide_mm),
             "h_meas_mm": None if self.slide_state is None else float(self.slide_state.position_mm),

@@ -194,7 +194,8 @@ def rmse_from_ticks(ticks: list[dict[str, Any]]) -> dict[str, Any] | None:
     """Table I from recorded tracking ticks (phase == "track"), grouped by trial."""
     by_trial: dict[int, list[dict[str, Any]]] = {}
     for t in ticks:
-        if t.get("phase") == "track" and t.get("des_x_mm") is not None and t.get("tip_x_mm") is not None:
+        sampled = t.get("sample", t.get("phase") == "track")  # "sample" marks the ticks the live table used
+        if sampled and t.get("des_x_mm") is not None and t.get("tip_x_mm") is not None:
             by_trial.setdefault(int(t.get("trial", 1)), []).append(t)
     if not by_trial:
         return None

@@ -235,3 +235,57 @@ def make_fake(geometry: RobotGeometry = DEFAULT_GEOMETRY):
                     camera_to_rcm=np.eye(4))
     pipe.controllers = controllers
     return rig, pipe, w
+
+
+# ---- harness: a lifespan-run app with an httpx client -------------------------------------
+import asyncio as _asyncio
+import contextlib as _contextlib
+
+TOKEN = "test-token-123"
+
+
+@_contextlib.asynccontextmanager
+async def running_app(tmp_path, **overrides):
+    import httpx
+
+    from vertip.server.app import create_app
+    from vertip.server.config import ServerConfig
+
+    rig, pipe, world = make_fake()
+    kw = dict(rate_hz=100.0, viser=False, recordings_dir=tmp_path / "rec", token=TOKEN, approach_speed_mm_s=200.0,
+              camera_stale_s=0.3)
+    kw.update(overrides)
+    app = create_app(ServerConfig(**kw), rig=rig, pipeline=pipe)
+    async with app.router.lifespan_context(app):
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test",
+                                     headers={"Authorization": f"Bearer {TOKEN}"}) as client:
+            client.app, client.world, client.pipe = app, world, pipe
+            yield client
+
+
+async def wait_state(client, state, timeout_s=5.0):
+    t = 0.0
+    while t < timeout_s:
+        s = (await client.get("/api/status")).json()
+        if s["state"] == state:
+            return s
+        await _asyncio.sleep(0.02)
+        t += 0.02
+    raise AssertionError(f"state {s['state']} (fault {s.get('fault')}) never became {state}")
+
+
+async def ready(client):
+    assert (await client.post("/api/enable")).status_code == 200
+    assert (await client.post("/api/home")).status_code == 200
+    return await wait_state(client, "READY")
+
+
+async def wait_run(client, run_id, timeout_s=10.0):
+    t = 0.0
+    while t < timeout_s:
+        info = (await client.get(f"/api/runs/{run_id}")).json()
+        if info["state"] not in ("running", "paused"):
+            return info
+        await _asyncio.sleep(0.02)
+        t += 0.02
+    raise AssertionError(f"run {run_id} still {info['state']}")
