@@ -1,0 +1,295 @@
+"""Algorithm 2 done right: boustrophedon coverage of a mask, connected and smoothed.
+
+Works on any boolean raster (image pixels, or the rectified work-plane raster plan.py builds).
+Raster coordinates are continuous (x, y) = (column, row); pixel j spans [j, j + 1).
+1. pixelise the mask into cells of ``cell`` raster px (Algorithm 2, line 4);
+2. order occupied cells row by row in alternating direction (lines 5-13). The paper pushes
+   [j, i] for every occupied cell of a row and so jumps across gaps; here every row is split
+   into runs, each run is entered at the end nearest the previous one, and a connection that
+   would leave the region by more than the tolerance is routed through occupied cells (BFS).
+   Each 8-connected piece is swept completely before the next; hops between pieces are
+   marked as transit (piece index -1);
+3. connect the cell centres (line 14) and smooth them with a cubic spline through the knots
+   (line 15, interp1 'spline'); every knot span whose spline leaves the allowed set (region
+   dilated by ``tol`` and inside ``hard``) falls back to PCHIP, then to the straight polyline.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from scipy.interpolate import CubicSpline, PchipInterpolator
+
+from vertip.core.errors import InvalidInputError
+
+
+@dataclass(frozen=True)
+class CoveragePath:
+    """A planned path in raster coordinates."""
+
+    points: np.ndarray  # (N, 2) smoothed path (x, y) raster units
+    piece: np.ndarray  # (N,) int: piece index along the path, -1 on transit hops
+    knots: np.ndarray  # (M, 2) connected cell centres (the unsmoothed polyline)
+    knot_piece: np.ndarray  # (M,) int
+    grid: np.ndarray  # (U, V) bool occupied cells
+    cell: tuple[float, float]  # (cell height, cell width) raster units
+    spans_total: int
+    spans_pchip: int
+    spans_linear: int
+    max_excursion: float  # largest distance outside the region along sucking parts, raster units
+
+
+def pixelise(mask: np.ndarray, cell: tuple[float, float], min_fill: float = 1e-6) -> np.ndarray:
+    """(U, V) occupancy: a cell is occupied when more than ``min_fill`` of it is region."""
+    h, w = mask.shape
+    ch, cw = cell
+    u, v = max(1, int(np.ceil(h / ch - 1e-9))), max(1, int(np.ceil(w / cw - 1e-9)))
+    ph, pw = int(round(u * ch)), int(round(v * cw))
+    padded = np.zeros((max(ph, h), max(pw, w)), np.float32)
+    padded[:h, :w] = mask
+    frac = cv2.resize(padded[:ph, :pw], (v, u), interpolation=cv2.INTER_AREA)
+    return frac > min_fill
+
+
+def row_runs(grid: np.ndarray) -> list[tuple[int, int, int]]:
+    """Maximal horizontal runs of occupied cells: (row, first col, last col)."""
+    runs = []
+    for r in range(grid.shape[0]):
+        row = np.concatenate([[0], grid[r].astype(np.int8), [0]])
+        d = np.diff(row)
+        for c0, c1 in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1):
+            runs.append((r, int(c0), int(c1)))
+    return runs
+
+
+def _bfs(grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]]:
+    """Shortest 8-connected route over occupied cells (both ends included)."""
+    u, v = grid.shape
+    prev = {start: None}
+    q = deque([start])
+    while q:
+        cur = q.popleft()
+        if cur == goal:
+            break
+        r, c = cur
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                n = (r + dr, c + dc)
+                if (dr or dc) and 0 <= n[0] < u and 0 <= n[1] < v and grid[n] and n not in prev:
+                    prev[n] = cur
+                    q.append(n)
+    if goal not in prev:
+        return [start, goal]
+    path, cur = [], goal
+    while cur is not None:
+        path.append(cur)
+        cur = prev[cur]
+    return path[::-1]
+
+
+class _Checker:
+    """Distance-outside-region lookups for segments in raster coordinates."""
+
+    def __init__(self, region: np.ndarray, hard: np.ndarray | None, tol: float):
+        self.dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
+        self.hard = hard
+        self.tol = tol
+        self.h, self.w = region.shape
+
+    def excursion(self, pts: np.ndarray) -> np.ndarray:
+        """Distance outside the region at points; inf where outside the hard limit or raster."""
+        j = np.floor(pts[:, 0]).astype(int)
+        i = np.floor(pts[:, 1]).astype(int)
+        inside = (i >= 0) & (i < self.h) & (j >= 0) & (j < self.w)
+        out = np.full(len(pts), np.inf)
+        ii, jj = i[inside], j[inside]
+        d = self.dist[ii, jj].astype(float)
+        if self.hard is not None:
+            d[~self.hard[ii, jj]] = np.inf
+        out[inside] = d
+        return out
+
+    def segment_ok(self, a: np.ndarray, b: np.ndarray) -> bool:
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) * 2)) + 1)
+        t = np.linspace(0, 1, n)[:, None]
+        return bool(self.excursion(a + t * (b - a)).max() <= self.tol)
+
+
+def boustrophedon(grid: np.ndarray, centre, ok) -> tuple[list[tuple[int, int]], list[int]]:
+    """Cell order and piece index (-1 = transit into the cell) over all occupied cells.
+
+    ``centre(cell) -> (x, y)`` and ``ok(p, q) -> bool`` (segment stays inside) come from the caller.
+    """
+    n_pieces, lab = cv2.connectedComponents(grid.astype(np.uint8), connectivity=8)
+    runs = row_runs(grid)
+    run_piece = [int(lab[r, c0]) for r, c0, _ in runs]
+    by_row: dict[int, list[int]] = {}
+    for k, (r, _, _) in enumerate(runs):
+        by_row.setdefault(r, []).append(k)
+    unvisited = set(range(len(runs)))
+    order: list[tuple[int, int]] = []
+    piece_of: list[int] = []
+    piece_no = -1
+    cur: tuple[int, int] | None = None
+    vdir = 1
+    current_label = -1
+
+    def ends(k):
+        r, c0, c1 = runs[k]
+        return (r, c0), (r, c1)
+
+    def dist2(a, b):
+        return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2
+
+    while unvisited:
+        nxt = None
+        if cur is not None:
+            for dv in (vdir, -vdir):  # a run in the next row touching the current run
+                r, c0, c1 = runs[cur_run]
+                cands = [k for k in by_row.get(r + dv, ()) if k in unvisited
+                         and runs[k][1] <= c1 + 1 and runs[k][2] >= c0 - 1]
+                if cands:
+                    nxt = min(cands, key=lambda k: min(dist2(cur, e) for e in ends(k)))
+                    vdir = dv
+                    break
+            if nxt is None:  # same piece, nearest unvisited run
+                same = [k for k in unvisited if run_piece[k] == current_label]
+                if same:
+                    nxt = min(same, key=lambda k: min(dist2(cur, e) for e in ends(k)))
+        new_piece = nxt is None
+        if new_piece:
+            # Enter a new piece at its top or bottom row, whichever end is nearest.
+            top = {run_piece[k]: runs[k][0] for k in sorted(unvisited, key=lambda k: -runs[k][0])}
+            bot = {run_piece[k]: runs[k][0] for k in sorted(unvisited, key=lambda k: runs[k][0])}
+            pool = [k for k in unvisited if runs[k][0] in (top[run_piece[k]], bot[run_piece[k]])]
+            if cur is None:
+                nxt = min(pool, key=lambda k: (runs[k][0], runs[k][1]))
+            else:
+                nxt = min(pool, key=lambda k: min(dist2(cur, e) for e in ends(k)))
+            current_label = run_piece[nxt]
+            piece_no += 1
+            vdir = 1 if runs[nxt][0] == top[current_label] else -1
+        e0, e1 = ends(nxt)
+        entry, exit_ = (e0, e1) if cur is None or dist2(cur, e0) <= dist2(cur, e1) else (e1, e0)
+        if cur is not None and not new_piece and not ok(centre(cur), centre(entry)):
+            route = _bfs(grid, cur, entry)[1:-1]
+            order.extend(route)
+            piece_of.extend([piece_no] * len(route))
+        step = 1 if exit_[1] >= entry[1] else -1
+        cells = [(entry[0], c) for c in range(entry[1], exit_[1] + step, step)]
+        order.extend(cells)
+        piece_of.extend([-1 if (new_piece and cur is not None) else piece_no] + [piece_no] * (len(cells) - 1))
+        cur, cur_run = exit_, nxt
+        unvisited.discard(nxt)
+    return order, piece_of
+
+
+def _smooth(knots: np.ndarray, checker: _Checker, step: float) -> tuple[np.ndarray, int, int, int]:
+    """Spline through knots; failing spans fall back to PCHIP, then linear."""
+    if len(knots) < 2:
+        return knots.copy(), 0, 0, 0
+    seg = np.linalg.norm(np.diff(knots, axis=0), axis=1)
+    t = np.concatenate([[0.0], np.cumsum(seg)])
+    if len(knots) == 2:
+        spans = [np.linspace(knots[0], knots[1], max(2, int(seg[0] / step) + 1))]
+        return np.vstack(spans), 1, 0, 1
+    cs = CubicSpline(t, knots, bc_type="natural")
+    pc = PchipInterpolator(t, knots)
+    out = [knots[:1]]
+    n_p = n_l = 0
+    for i in range(len(knots) - 1):
+        m = max(2, int(np.ceil(seg[i] / step)) + 1)
+        ts = np.linspace(t[i], t[i + 1], m)[1:]
+        pts = cs(ts)
+        if checker.excursion(pts).max() > checker.tol:
+            pts = pc(ts)
+            n_p += 1
+            if checker.excursion(pts).max() > checker.tol:
+                pts = knots[i] + (ts - t[i])[:, None] / seg[i] * (knots[i + 1] - knots[i])
+                n_l += 1
+                n_p -= 1
+        out.append(pts)
+    return np.vstack(out), len(knots) - 1, n_p, n_l
+
+
+def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
+                  hard: np.ndarray | None = None, smooth: bool = True) -> CoveragePath:
+    """Boustrophedon over ``region`` (bool raster) with cells of ``cell`` = (h, w) raster units.
+
+    ``tol``: how far (raster units) the path may stray outside the region (the footprint radius).
+    ``hard``: bool raster the path must never leave (the reachable disk), or None.
+    """
+    region = np.asarray(region, bool)
+    if region.ndim != 2 or not region.any():
+        raise InvalidInputError("coverage needs a non-empty 2-D region mask")
+    ch, cw = float(cell[0]), float(cell[1])
+    if not (ch > 0 and cw > 0):
+        raise InvalidInputError(f"cell size must be > 0, got {cell}")
+    grid = pixelise(region, (ch, cw))
+    checker = _Checker(region, hard, tol)
+
+    def centre(rc):
+        return np.array([(rc[1] + 0.5) * cw, (rc[0] + 0.5) * ch])
+
+    order, piece_of = boustrophedon(grid, centre, lambda p, q: checker.segment_ok(p, q))
+    knots = np.array([centre(c) for c in order])
+    # A partly filled cell's centre can lie beyond the tolerance: pull it onto the region.
+    bad = checker.excursion(knots) > tol
+    if bad.any():
+        _, (iy, ix) = ndimage.distance_transform_edt(~region, return_indices=True)
+        for k in np.flatnonzero(bad):
+            i = int(np.clip(np.floor(knots[k, 1]), 0, region.shape[0] - 1))
+            j = int(np.clip(np.floor(knots[k, 0]), 0, region.shape[1] - 1))
+            knots[k] = (ix[i, j] + 0.5, iy[i, j] + 0.5)
+    kp = np.array(piece_of)
+    step = 0.25 * min(ch, cw)
+    chunks = []
+    n_tot = n_p = n_l = 0
+    starts = [0] + [k for k in range(1, len(knots)) if kp[k] == -1] + [len(knots)]
+    for a, b in zip(starts[:-1], starts[1:]):
+        if smooth:
+            pts, nt, npc, nl = _smooth(knots[a:b], checker, step)
+        else:
+            pts, nt, npc, nl = knots[a:b].copy(), b - a - 1, 0, b - a - 1
+        n_tot, n_p, n_l = n_tot + nt, n_p + npc, n_l + nl
+        chunks.append(pts)
+    points = np.vstack(chunks)
+    piece = _piece_labels(chunks)
+    exc = checker.excursion(points[piece >= 0])
+    return CoveragePath(points=points, piece=piece, knots=knots, knot_piece=kp, grid=grid, cell=(ch, cw),
+                        spans_total=n_tot, spans_pchip=n_p, spans_linear=n_l,
+                        max_excursion=float(exc.max()) if len(exc) else 0.0)
+
+
+def _piece_labels(chunks: list[np.ndarray]) -> np.ndarray:
+    """Piece k's points get k; the first point of every later piece gets -1: the segment
+    arriving at a point labelled -1 is a transit hop between pieces (not sucking)."""
+    labels = []
+    for k, c in enumerate(chunks):
+        lab = np.full(len(c), k)
+        if k > 0:
+            lab[0] = -1
+        labels.append(lab)
+    return np.concatenate(labels)
+
+
+def coverage_fraction(region: np.ndarray, points: np.ndarray, radius: float,
+                      sucking: np.ndarray | None = None) -> float:
+    """Fraction of region pixels (centres) within ``radius`` of the path polyline."""
+    if not region.any():
+        return 0.0
+    canvas = np.full(region.shape, 255, np.uint8)
+    pts = np.round((points - 0.5) * 16).astype(np.int32)  # pixel centres at integer + 0.5
+    if sucking is None:
+        sucking = np.ones(len(points), bool)
+    seg_ok = sucking[1:]
+    if len(pts) == 1:
+        cv2.circle(canvas, tuple(int(v) for v in pts[0]), 0, 0, -1, shift=4)
+    for a, b, ok in zip(pts[:-1], pts[1:], seg_ok):
+        if ok:
+            cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), 0, 1, cv2.LINE_8, shift=4)
+    dist = cv2.distanceTransform(canvas, cv2.DIST_L2, 5)
+    return float(np.mean(dist[region] <= radius + 0.5))
