@@ -1,0 +1,485 @@
+// Vertip operator console: boot, shared context, header (state, health, lease), abort,
+// event log and live charts. The workflow panels live in their own modules.
+import { Api, Telemetry, takeToken, setToken, forgetToken, ApiError } from "./api.js";
+import { StripChart } from "./chart.js";
+import { initSuction } from "./suction.js";
+import { initTrajectory } from "./trajectory.js";
+import { initRecordings } from "./recordings.js";
+import { initJog } from "./jog.js";
+import { fmtNum, fmtVec } from "./util.js";
+
+const $ = (id) => document.getElementById(id);
+const STATES_CONTROL = ["DISABLED", "ENABLED", "HOMING", "READY", "RUNNING", "PAUSED", "FAULT"];
+
+/** What each gated action needs: the states that allow it and whether it needs the lease. */
+const GATES = {
+  enable: { states: ["DISABLED"], lease: true, why: "only from DISABLED" },
+  disable: { states: ["ENABLED", "READY", "PAUSED", "FAULT"], lease: true, why: "not while homing or running" },
+  home: { states: ["ENABLED", "READY"], lease: true, why: "needs ENABLED or READY (enable first)" },
+  reset: { states: ["FAULT"], lease: true, why: "only after a fault" },
+  pause: { states: ["RUNNING"], lease: true, why: "nothing is running" },
+  resume: { states: ["PAUSED"], lease: true, why: "nothing is paused" },
+  jog: { states: ["READY"], lease: true, why: "needs READY (home first; not during a run)" },
+  run: { states: ["READY"], lease: true, why: "needs READY (home first; not during a run)" },
+  replay: { states: null, lease: true },
+  plan: { states: null, lease: false },
+};
+
+class Console {
+  constructor() {
+    this.api = null;
+    this.telemetry = null;
+    this.state = "UNKNOWN";
+    this.mode = null;
+    this.status = null;
+    this.tick = null;
+    this.haveControl = false;
+    this.holder = null;
+    this.listeners = {};
+    this.tickTimes = []; // [tick, t_s] of the last ticks, for the measured loop rate
+    this.lastTickAt = 0;
+    this.wsUp = false;
+    this.headerDirty = true;
+    this.replaying = false;
+  }
+
+  on(ev, fn) { (this.listeners[ev] ||= []).push(fn); }
+  emit(ev, data) { for (const fn of this.listeners[ev] || []) fn(data); }
+
+  /** null when allowed, otherwise the reason shown next to / on the control. */
+  why(action) {
+    const g = GATES[action];
+    if (!g) return null;
+    if (g.lease && !this.haveControl) {
+      return this.holder ? `read-only: control is held by ${holderName(this.holder)}` : "read-only: take control first";
+    }
+    if (this.state === "UNKNOWN") return "waiting for the robot state";
+    if (g.states && !g.states.includes(this.state)) return `${g.why} — now ${this.state}`;
+    return null;
+  }
+
+  /** Apply a gate to a button: disabled + tooltip + inline text in `whyEl` (optional). */
+  gate(btn, action, extraReason = null) {
+    const r = extraReason || this.why(action);
+    btn.disabled = !!r;
+    btn.title = r ? `${btn.textContent.trim()}: ${r}` : "";
+    return r;
+  }
+
+  // ---- log + errors --------------------------------------------------------------------
+  log(level, message, { kind = "", t_s = null } = {}) {
+    const li = document.createElement("li");
+    li.dataset.level = level;
+    const now = new Date();
+    const ts = now.toLocaleTimeString([], { hour12: false }) + "." + String(now.getMilliseconds()).padStart(3, "0");
+    li.innerHTML = `<span class="mono"></span><span class="lvl"></span><span class="msg"></span>`;
+    li.children[0].textContent = ts;
+    li.children[0].title = t_s != null ? `robot time ${Number(t_s).toFixed(2)} s` : "browser time";
+    li.children[1].textContent = level;
+    li.children[2].textContent = kind ? `${message}` : message;
+    if (kind) li.children[2].title = kind;
+    const list = $("log");
+    list.prepend(li);
+    while (list.children.length > 400) list.lastChild.remove();
+  }
+
+  /** Show a failed request: the server's message verbatim, in the banner and the log. */
+  error(err, what = "") {
+    const text = err && err.text ? err.text : String(err && err.message ? err.message : err);
+    const status = err && err.status ? ` [${err.status}]` : "";
+    const msg = what ? `${what}: ${text}` : text;
+    this.log("error", msg + status, { kind: err && err.kind });
+    this.banner(msg, "error");
+  }
+
+  banner(text, level = "error", ms = 10000) {
+    const b = $("banner");
+    b.textContent = text;
+    b.dataset.level = level;
+    b.hidden = false;
+    clearTimeout(this.bannerTimer);
+    if (ms) this.bannerTimer = setTimeout(() => { if (!this.faultBanner) b.hidden = true; }, ms);
+  }
+
+  /** Run an API call with the error shown to the operator; returns the result or null. */
+  async call(what, fn) {
+    try {
+      return await fn();
+    } catch (e) {
+      this.error(e, what);
+      return null;
+    }
+  }
+
+  // ---- state from telemetry/status -------------------------------------------------------
+  setState(s) {
+    if (!s || s === this.state) return;
+    const prev = this.state;
+    this.state = s;
+    this.headerDirty = true;
+    if (prev !== "UNKNOWN") this.log(s === "FAULT" ? "error" : "info", `state ${prev} → ${s}`, { kind: "state" });
+    this.emit("state", s);
+    this.refreshGates();
+  }
+
+  setControl(holder) {
+    const mine = !!holder && holder.client_id === this.api.client;
+    const changed = mine !== this.haveControl || JSON.stringify(holder) !== JSON.stringify(this.holder);
+    this.holder = holder;
+    if (mine !== this.haveControl) {
+      this.haveControl = mine;
+      this.log(mine ? "info" : "warning", mine ? "this browser holds control" :
+        (holder ? `read-only: control is held by ${holderName(holder)}` : "control released"), { kind: "lease" });
+    }
+    if (changed) { this.renderControl(); this.refreshGates(); }
+    // Our lease lapsed (e.g. the tab stalled) and nobody else took it: take it back.
+    if (!holder && this.wantControl && !this.acquiring) this.acquireControl(false);
+  }
+
+  renderControl() {
+    const el = $("control");
+    el.dataset.readonly = String(!this.haveControl);
+    el.textContent = "";
+    if (this.haveControl) {
+      el.textContent = "You have control of the robot.";
+      const rel = button("Release control", "btn small subtle", () => this.releaseControl());
+      el.append(" ", rel);
+    } else {
+      el.textContent = this.holder
+        ? `Read-only view — control is held by ${holderName(this.holder)}. You can still ABORT.`
+        : "Read-only view — nobody holds control.";
+      const take = button("Take control", "btn small", () => this.acquireControl(true));
+      take.id = "btn-take-control";
+      if (this.holder) { take.disabled = true; take.title = `held by ${holderName(this.holder)}`; }
+      el.append(" ", take);
+    }
+  }
+
+  refreshGates() { this.emit("gates"); }
+
+  async acquireControl(userAsked = false) {
+    this.acquiring = true;
+    try {
+      const r = await this.api.acquire();
+      this.wantControl = true; // from now on, a lapsed lease is re-taken automatically
+      this.setControl(r && r.holder ? r.holder : { client_id: this.api.client, name: this.api.name });
+    } catch (e) {
+      if (e instanceof ApiError && e.status === 409) {
+        this.wantControl = false; // someone else has it: never grab it back without being asked
+        this.setControl(e.body.holder || null);
+        if (userAsked) this.error(e, "Take control");
+        else this.log("warning", e.text, { kind: "lease" });
+      } else if (!(e instanceof ApiError && e.status === 401)) {
+        this.error(e, "Take control");
+      }
+    } finally {
+      this.acquiring = false;
+    }
+  }
+
+  async releaseControl() {
+    this.wantControl = false;
+    await this.call("Release control", () => this.api.release());
+    this.setControl(null);
+  }
+
+  /** Keep the lease alive: over the socket every 250 ms, or REST when the socket is down. */
+  heartbeat() {
+    if (!this.haveControl) return;
+    const msg = { type: "heartbeat", client_id: this.api.client };
+    if (this.telemetry && this.telemetry.send(msg)) {
+      this.wsBeats = (this.wsBeats || 0) + 1;
+      if (this.wsBeats % 4) return; // REST every ~1 s as well: renews even if WS beats are ignored
+    }
+    if (this.beatInFlight) return;
+    this.beatInFlight = true;
+    this.api.heartbeat()
+      .then((r) => { if (r && r.renewed === false) this.setControl(r.holder || null); })
+      .catch((e) => {
+        if (e instanceof ApiError && e.status === 409) { this.setControl(e.body.holder || null); this.log("warning", e.text, { kind: "lease" }); }
+      })
+      .finally(() => { this.beatInFlight = false; });
+  }
+
+  async pollStatus() {
+    try {
+      const s = await this.api.get("/api/status", { timeoutMs: 3000 });
+      this.status = s;
+      this.statusOk = true;
+      if (s.mode) this.mode = s.mode;
+      if (!this.wsUp || performance.now() - this.lastTickAt > 1000) this.setState(s.state);
+      if (s.control !== undefined) this.setControl(s.control ? s.control.holder ?? null : null);
+      this.setScene(s.viser_url);
+      this.setFault(s.state === "FAULT" ? s.fault : null);
+      this.headerDirty = true;
+      this.emit("status", s);
+    } catch (e) {
+      this.statusOk = false;
+      this.headerDirty = true;
+    }
+  }
+
+  setFault(f) {
+    const had = this.faultBanner;
+    this.faultBanner = f ? `FAULT — ${f.kind ? f.kind + ": " : ""}${f.detail || ""} Reset once the cause is cleared.` : null;
+    if (this.faultBanner) this.banner(this.faultBanner, "error", 0);
+    else if (had) $("banner").hidden = true;
+  }
+
+  setScene(url) {
+    const frame = $("scene"), msg = $("scene-msg");
+    if (!url) {
+      if (this.status && "viser_url" in this.status) msg.textContent = "The 3-D scene is not running on this server (started without viser).";
+      return;
+    }
+    if (this.sceneUrl === url) return;
+    this.sceneUrl = url;
+    const u = new URL(url, window.location.href);
+    // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it.
+    if (!u.searchParams.has("initialCameraPosition")) {
+      u.searchParams.set("initialCameraPosition", "0.23,-0.30,0.03");
+      u.searchParams.set("initialCameraLookAt", "0,0,-0.12");
+      u.searchParams.set("initialCameraUp", "0,0,1");
+    }
+    frame.src = u.toString();
+    frame.addEventListener("load", () => { msg.hidden = true; }, { once: true });
+    msg.textContent = `Loading the 3-D scene from ${url} …`;
+  }
+
+  onMessage(m) {
+    if (m.type === "hello") {
+      if (m.mode) this.mode = m.mode;
+      if (m.rate_hz) this.serverRate = m.rate_hz;
+      this.setState(m.state);
+      if (m.viser_url) this.setScene(m.viser_url);
+      if (m.control) this.setControl(m.control.holder || null);
+      return;
+    }
+    if (m.type !== "tick" && m.type !== "replay") {
+      if (m.type === "error" && m.detail) this.log("error", m.detail, { kind: m.error });
+      return;
+    }
+    const now = performance.now();
+    const replay = !!m.replay || m.type === "replay";
+    if (replay) {
+      // A replay's ticks drive the charts (and the server drives the scene); the live
+      // robot's state, tip and lease keep coming from the live ticks.
+      this.lastReplayAt = now;
+      if (!this.replaying) { this.replaying = true; $("replay-badge").hidden = false; this.emit("replay-mode", true); }
+      this.replayTick = m;
+      this.charts.err.push(m.t_s, [m.error_mm]);
+      this.charts.theta.push(m.t_s, [m.theta_deg]);
+      this.emit("replay-tick", m);
+      return;
+    }
+    this.lastTickAt = now;
+    // Loop rate from the server's own tick counter and clock (arrival times bunch up when
+    // the browser is busy); gaps in the counter are ticks dropped for this client.
+    this.tickTimes.push([m.tick, m.t_s]);
+    if (this.tickTimes.length > 41) this.tickTimes.shift();
+    if (this.tick && m.tick > this.tick.tick + 1) this.dropped = (this.dropped || 0) + (m.tick - this.tick.tick - 1);
+    this.tick = m;
+    if (this.replaying && now - this.lastReplayAt > 1500) {
+      this.replaying = false; $("replay-badge").hidden = true; this.emit("replay-mode", false);
+      this.charts.err.clear(); this.charts.theta.clear();
+    }
+    this.setState(m.state);
+    if (!this.replaying) {
+      this.charts.err.push(m.t_s, [m.error_mm]);
+      this.charts.theta.push(m.t_s, [m.theta_deg]);
+    }
+    for (const ev of m.events || []) this.log(ev.level || "info", ev.message || ev.kind, { kind: ev.kind, t_s: ev.t_s });
+    this.headerDirty = true;
+    this.emit("tick", m);
+  }
+
+  /** Header text, once per animation frame at most (ticks may arrive faster). */
+  renderHeader() {
+    requestAnimationFrame(() => this.renderHeader());
+    const now = performance.now();
+    const age = now - this.lastTickAt;
+    const health = !this.wsUp ? "down" : age < 500 ? "ok" : "stale";
+    const conn = $("conn");
+    if (conn.dataset.health !== health) this.headerDirty = true;
+    if (!this.headerDirty) return;
+    this.headerDirty = false;
+    const st = $("state");
+    st.dataset.state = this.state;
+    st.textContent = this.state === "UNKNOWN" ? "—" : this.state;
+    const mode = $("mode");
+    mode.dataset.mode = this.mode || "";
+    mode.textContent = this.mode === "hardware" ? "HARDWARE" : this.mode === "sim" ? "simulator" : "—";
+    conn.dataset.health = health;
+    conn.textContent = health === "ok" ? "live" : health === "stale" ? `stale ${(age / 1000).toFixed(1)} s` :
+      (this.statusOk ? "telemetry reconnecting" : "server unreachable");
+    const tt = this.tickTimes;
+    const span = tt.length > 1 ? tt.at(-1)[1] - tt[0][1] : 0;
+    const rate = span > 0 ? (tt.at(-1)[0] - tt[0][0]) / span : 0;
+    const loop = this.status && this.status.loop;
+    const p99 = loop && loop.period_ms_p99 != null ? ` · p99 ${loop.period_ms_p99.toFixed(1)} ms` : "";
+    $("rate").textContent = `${health === "ok" ? rate.toFixed(1) : "—"} Hz${p99}`;
+    $("rate").title = `Loop rate measured from the telemetry; server loop ${loop ? `${loop.rate_hz} Hz nominal, period p50 ${fmtNum(loop.period_ms_p50, 1)} ms, overruns ${loop.overruns}, missed ticks ${loop.missed_ticks}` : "unknown"}; ticks dropped for this browser: ${this.dropped || 0}`;
+    const t = this.tick;
+    $("tip").textContent = t && t.tip_mm ? `tip ${fmtVec(t.tip_mm)} mm` : "tip —";
+    if (t) {
+      $("err-now").textContent = fmtNum(t.error_mm, 2) + " mm";
+      $("theta-now").textContent = fmtNum(t.theta_deg, 2) + "°";
+    }
+  }
+
+  renderHint() {
+    const parts = [];
+    for (const [id, action] of [["btn-enable", "enable"], ["btn-home", "home"], ["btn-reset", "reset"], ["btn-disable", "disable"]]) {
+      const r = this.gate($(id), action);
+      if (r && !r.startsWith("read-only") && action !== "disable") parts.push(`${$(id).textContent}: ${r}`);
+    }
+    const next = { DISABLED: "Next: Enable", ENABLED: "Next: Home", READY: "Ready: jog, plan suction or run a trajectory",
+      RUNNING: "Running — Pause or ABORT (Esc)", PAUSED: "Paused — Resume or ABORT", FAULT: "Fault — clear the cause, then Reset",
+      HOMING: "Homing…" }[this.state];
+    $("hint").textContent = [next, ...parts].filter(Boolean).join("  ·  ");
+  }
+
+  /** POST a state request; the answer's state is used only if no newer tick has arrived. */
+  async command(path, what, body = {}) {
+    const sentAt = performance.now();
+    const s = await this.call(what, () => this.api.post(path, body));
+    if (s && s.state && this.lastTickAt < sentAt) this.setState(s.state);
+    return s;
+  }
+
+  async abort(source) {
+    this.log("warning", `ABORT requested (${source})`, { kind: "abort" });
+    // The socket path lands on the next tick even if REST is slow; REST confirms.
+    const sent = this.telemetry && this.telemetry.send({ type: "abort" });
+    try {
+      await this.api.post("/api/abort", { reason: `operator (${source})` }, { timeoutMs: 3000 });
+    } catch (e) {
+      if (e instanceof ApiError && e.status === 409) this.log("info", `abort: ${e.text}`, { kind: "abort" });
+      else if (!sent) this.error(e, "ABORT");
+      else this.log("warning", `abort over REST failed (${e.text}); sent over telemetry`, { kind: "abort" });
+    }
+  }
+}
+
+function holderName(h) {
+  if (!h) return "nobody";
+  return h.name && h.name !== h.client_id ? `'${h.name}' (${h.client_id})` : `client ${h.client_id}`;
+}
+function button(text, cls, onclick) {
+  const b = document.createElement("button");
+  b.type = "button"; b.className = cls; b.textContent = text; b.addEventListener("click", onclick);
+  return b;
+}
+
+function showGate(reason) {
+  $("app").hidden = true;
+  $("gate").hidden = false;
+  $("gate-reason").textContent = reason || "";
+  $("gate-form").onsubmit = (e) => {
+    e.preventDefault();
+    const t = $("gate-token").value.trim();
+    if (t) { setToken(t); window.location.reload(); }
+  };
+}
+
+function initTabs() {
+  const tabs = Array.from(document.querySelectorAll('[role="tab"]'));
+  const select = (tab) => {
+    for (const t of tabs) {
+      const on = t === tab;
+      t.setAttribute("aria-selected", String(on));
+      t.tabIndex = on ? 0 : -1;
+      $(t.getAttribute("aria-controls")).hidden = !on;
+    }
+    tab.dispatchEvent(new CustomEvent("tab-shown", { bubbles: true }));
+  };
+  tabs.forEach((t, i) => {
+    t.addEventListener("click", () => select(t));
+    t.addEventListener("keydown", (e) => {
+      if (e.key === "ArrowRight" || e.key === "ArrowLeft") {
+        e.preventDefault(); e.stopPropagation();
+        const n = tabs[(i + (e.key === "ArrowRight" ? 1 : tabs.length - 1)) % tabs.length];
+        select(n); n.focus();
+      }
+    });
+  });
+}
+
+async function boot() {
+  const token = takeToken();
+  if (!token) { showGate(""); return; }
+  const app = new Console();
+  window.vertip = app; // for debugging from the devtools console (and the browser tests)
+  app.api = new Api({ token, name: `browser ${navigator.platform || ""}`.trim() });
+  app.api.onUnauthorized = (e) => {
+    forgetToken();
+    showGate(`The server refused the token: ${e.text}`);
+  };
+  try {
+    await app.api.get("/api/status", { timeoutMs: 5000 });
+  } catch (e) {
+    if (e.status === 401) return; // gate already shown
+    // unreachable: start anyway, the header shows it and the loops retry
+  }
+  $("gate").hidden = true;
+  $("app").hidden = false;
+  initTabs();
+
+  app.charts = {
+    err: new StripChart($("chart-err"), { series: [{ label: "error", color: "#0b7a75" }], band: { lo: 0, hi: 5 }, unit: "mm", yMaxMin: 6 }),
+    theta: new StripChart($("chart-theta"), { series: [{ label: "Θ", color: "#2f6fb0" }], band: { lo: 0, hi: 6 }, unit: "°", yMaxMin: 8 }),
+  };
+  for (const lvl of ["info", "warning", "error"]) {
+    $(`log-${lvl}`).addEventListener("change", (e) => {
+      if (e.target.checked) delete $("log").dataset[`hide${cap(lvl)}`]; else $("log").dataset[`hide${cap(lvl)}`] = "1";
+    });
+  }
+
+  // header buttons
+  const act = (id, path, what) => $(id).addEventListener("click", () => app.command(path, what));
+  act("btn-enable", "/api/enable", "Enable");
+  act("btn-home", "/api/home", "Home");
+  act("btn-reset", "/api/reset", "Reset");
+  act("btn-disable", "/api/disable", "Disable");
+  $("btn-abort").addEventListener("click", () => app.abort("button"));
+  window.addEventListener("keydown", (e) => {
+    if (e.key === "Escape") { e.preventDefault(); app.abort("Esc key"); }
+  }, { capture: true });
+  app.on("gates", () => app.renderHint());
+
+  app.telemetry = new Telemetry(app.api, {
+    onMessage: (m) => app.onMessage(m),
+    onStatus: (s) => {
+      if (s.connected !== app.wsUp) {
+        app.log(s.connected ? "info" : "warning", s.connected ? "telemetry connected" : `telemetry lost: ${s.lastError || "closed"}; reconnecting`, { kind: "link" });
+      }
+      app.wsUp = s.connected;
+      app.headerDirty = true;
+      if (s.code === 4401 || s.code === 1008) app.pollStatus(); // may be a 401: pollStatus shows the gate
+    },
+  });
+
+  initJog(app);
+  initSuction(app);
+  initTrajectory(app);
+  initRecordings(app);
+
+  app.renderControl();
+  app.renderHint();
+  app.renderHeader();
+  await app.acquireControl(false);
+  app.telemetry.start();
+  await app.pollStatus();
+  setInterval(() => app.pollStatus(), 1000);
+  setInterval(() => app.heartbeat(), 250);
+  window.addEventListener("pagehide", () => {
+    if (!app.haveControl) return;
+    fetch("/api/control/release", { method: "POST", keepalive: true, headers: { ...app.api.headers(), "Content-Type": "application/json" },
+      body: JSON.stringify({ client_id: app.api.client }) }).catch(() => {});
+  });
+  app.log("info", `console opened (client ${app.api.client})`, { kind: "page" });
+}
+
+function cap(s) { return s[0].toUpperCase() + s.slice(1); }
+
+boot();

@@ -1,0 +1,231 @@
+// Suction panel: image in (upload / drop / sim capture), image-to-surface calibration,
+// region pick (seed click or polygon), grid resolution, planned path preview and stats,
+// start / pause / resume.
+import { EndoscopeView } from "./endoscope.js";
+import { fmtNum, fmtDuration, fmtVec, h, saveBlob } from "./util.js";
+
+export function initSuction(app) {
+  const $ = (id) => document.getElementById(id);
+  const S = { imageId: null, size: null, calibrated: false, planId: null, plan: null, selection: null, planSeq: 0 };
+  app.suction = S;
+
+  const view = new EndoscopeView($("endo"), {
+    onSeed: (p) => { S.selection = { seed_px: p }; plan(); },
+    onPolygon: (poly) => { S.selection = { polygon_px: poly }; plan(); },
+    onCalibPoint: (p) => addCalibPoint(p),
+  });
+  app.endoscope = view;
+
+  // ---- image in ------------------------------------------------------------------------
+  async function upload(file) {
+    if (!file) return;
+    if (file.type && !/^image\/(png|jpeg)$/.test(file.type)) {
+      app.banner(`"${file.name}" is ${file.type || "not an image"}; choose a PNG or JPEG endoscope image.`, "warning");
+      return;
+    }
+    const form = new FormData();
+    form.append("file", file, file.name);
+    $("img-info").textContent = `uploading ${file.name} …`;
+    const r = await app.call("Upload image", () => app.api.request("POST", "/api/suction/image", { form, timeoutMs: 60000 }));
+    if (!r) { $("img-info").textContent = ""; return; }
+    let bmp;
+    try { bmp = await createImageBitmap(file); } catch { bmp = await fetchImage(r.image_id, false); }
+    setImage(r, bmp, `${file.name}`);
+    app.log("info", `image ${r.image_id} uploaded (${r.width}×${r.height})`, { kind: "suction" });
+  }
+
+  async function capture() {
+    $("img-info").textContent = "capturing …";
+    const r = await app.call("Capture endoscope", () => app.api.post("/api/suction/capture", {}, { timeoutMs: 20000 }));
+    if (!r) { $("img-info").textContent = ""; return; }
+    const bmp = await fetchImage(r.image_id, false);
+    if (!bmp) return;
+    setImage(r, bmp, "simulated endoscope");
+    app.log("info", `endoscope frame ${r.image_id} captured (${r.width}×${r.height})`, { kind: "suction" });
+  }
+
+  async function fetchImage(id, overlay) {
+    try {
+      const blob = await app.api.blob(`/api/suction/image/${encodeURIComponent(id)}${overlay ? "?overlay=1" : ""}`);
+      return await createImageBitmap(blob);
+    } catch (e) {
+      app.error(e, overlay ? "Load segmentation overlay" : "Load image");
+      return null;
+    }
+  }
+
+  function setImage(r, bmp, label) {
+    S.imageId = r.image_id;
+    S.size = [r.width, r.height];
+    S.calibrated = !!r.calibrated;
+    S.planId = null; S.plan = null; S.selection = null;
+    view.setImage(bmp, S.size);
+    $("endo").dataset.imageId = r.image_id;
+    $("img-info").textContent = `${label} · ${r.width}×${r.height} px · id ${r.image_id}`;
+    $("calib-status").textContent = S.calibrated ? "calibrated by the simulator (known camera pose)" : "not calibrated — calibrate or load a calibration";
+    renderCalib();
+    renderPlan();
+    gates();
+  }
+
+  $("img-file").addEventListener("change", (e) => { upload(e.target.files[0]); e.target.value = ""; });
+  $("btn-capture").addEventListener("click", capture);
+  const drop = $("drop");
+  drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", (e) => {
+    e.preventDefault(); drop.classList.remove("over");
+    const f = e.dataTransfer && e.dataTransfer.files[0];
+    if (f) upload(f);
+  });
+
+  // ---- click mode ----------------------------------------------------------------------
+  for (const r of document.querySelectorAll('input[name="endo-mode"]')) {
+    r.addEventListener("change", () => {
+      if (!r.checked) return;
+      view.setMode(r.value);
+      $("poly-tools").hidden = r.value !== "polygon";
+      $("calib-tools").hidden = r.value !== "calibrate";
+    });
+  }
+  $("btn-poly-close").addEventListener("click", () => view.closePolygon());
+  $("btn-poly-clear").addEventListener("click", () => view.clearPolygon());
+  $("show-overlay").addEventListener("change", (e) => { view.showOverlay = e.target.checked; view.redraw(); });
+
+  // ---- calibration ---------------------------------------------------------------------
+  function addCalibPoint(p) {
+    const tip = app.tick && app.tick.tip_mm;
+    if (!tip) { app.banner("No live tip position yet: calibration needs telemetry (is the console connected?)", "warning"); return; }
+    view.calib.push({ px: p, rcm: tip.slice() });
+    renderCalib();
+    view.redraw();
+  }
+  function renderCalib() {
+    const ol = $("calib-list");
+    ol.textContent = "";
+    view.calib.forEach((cp, i) => {
+      ol.append(h("li", {}, `pixel (${fmtNum(cp.px[0], 0)}, ${fmtNum(cp.px[1], 0)}) ↔ tip (${fmtVec(cp.rcm)}) mm `,
+        h("button", { class: "btn small subtle", type: "button", "aria-label": `remove point ${i + 1}`,
+          onclick: () => { view.calib.splice(i, 1); renderCalib(); view.redraw(); } }, "×")));
+    });
+    const n = view.calib.length;
+    const btn = $("btn-calib-solve");
+    btn.disabled = n < 4 || !S.imageId;
+    btn.title = !S.imageId ? "load or capture an image first" : n < 4 ? `needs at least 4 points (have ${n})` : "";
+    $("btn-calib-undo").disabled = !n;
+  }
+  async function solveCalibration(pixels, rcm) {
+    const r = await app.call("Calibration", () => app.api.post("/api/suction/calibration",
+      { image_id: S.imageId, pixels, rcm_mm: rcm }));
+    if (!r) return;
+    S.calibrated = true;
+    S.homography = r.homography;
+    const e = r.reprojection_error_px;
+    $("calib-status").textContent = `calibrated from ${pixels.length} points · reprojection error ${fmtNum(e, 2)} px`;
+    app.log(e > 5 ? "warning" : "info", `calibration: reprojection error ${fmtNum(e, 2)} px (${pixels.length} points)`, { kind: "calibration" });
+    if (S.selection) plan();
+  }
+  $("btn-calib-solve").addEventListener("click", () =>
+    solveCalibration(view.calib.map((c) => c.px), view.calib.map((c) => c.rcm)));
+  $("btn-calib-undo").addEventListener("click", () => { view.calib.pop(); renderCalib(); view.redraw(); });
+  $("btn-calib-save").addEventListener("click", () => {
+    const data = { kind: "vertip-image-calibration", image_size: S.size, pixels: view.calib.map((c) => c.px),
+      rcm_mm: view.calib.map((c) => c.rcm), saved: new Date().toISOString() };
+    saveBlob(new Blob([JSON.stringify(data, null, 2)], { type: "application/json" }), "vertip-calibration.json");
+  });
+  $("calib-file").addEventListener("change", async (e) => {
+    const f = e.target.files[0];
+    e.target.value = "";
+    if (!f) return;
+    if (!S.imageId) { app.banner("Load or capture an image before loading a calibration.", "warning"); return; }
+    let data;
+    try { data = JSON.parse(await f.text()); } catch (err) { app.banner(`${f.name} is not JSON: ${err.message}`, "warning"); return; }
+    if (!Array.isArray(data.pixels) || !Array.isArray(data.rcm_mm)) {
+      app.banner(`${f.name} has no "pixels" and "rcm_mm" lists (save one with "Save points…").`, "warning");
+      return;
+    }
+    view.calib = data.pixels.map((px, i) => ({ px, rcm: data.rcm_mm[i] }));
+    renderCalib(); view.redraw();
+    solveCalibration(data.pixels, data.rcm_mm);
+  });
+
+  // ---- planning ------------------------------------------------------------------------
+  const grid = $("grid-u");
+  const gridVal = () => Number(grid.value);
+  grid.addEventListener("input", () => { $("grid-val").textContent = `${gridVal()} × ${gridVal()}`; });
+  let gridTimer = 0;
+  grid.addEventListener("change", () => { clearTimeout(gridTimer); gridTimer = setTimeout(() => { if (S.selection) plan(); }, 150); });
+
+  async function plan() {
+    if (!S.imageId || !S.selection) return;
+    const seq = ++S.planSeq; // only the newest answer is shown
+    const body = { image_id: S.imageId, ...S.selection, grid: [gridVal(), gridVal()] };
+    $("plan-stats").dataset.busy = "1";
+    try {
+      const r = await app.api.post("/api/suction/plan", body, { timeoutMs: 60000 });
+      if (seq !== S.planSeq) return;
+      S.planId = r.plan_id; S.plan = r;
+      view.setPath(r.path_px || null);
+      const ov = await fetchImage(S.imageId, true);
+      if (seq === S.planSeq && ov) view.setOverlay(ov);
+      app.log("info", `suction plan ${r.plan_id}: ${fmtNum(r.area_mm2, 0)} mm², path ${fmtNum(r.path_length_mm, 0)} mm, ~${fmtDuration(r.est_time_s)}`, { kind: "suction" });
+      for (const w of r.warnings || []) app.log("warning", w, { kind: "suction plan" });
+    } catch (e) {
+      if (seq !== S.planSeq) return;
+      S.planId = null; S.plan = null;
+      view.setPath(null);
+      app.error(e, "Plan suction");
+    } finally {
+      if (seq === S.planSeq) delete $("plan-stats").dataset.busy;
+      renderPlan();
+      gates();
+    }
+  }
+
+  function renderPlan() {
+    const p = S.plan;
+    const pct = (v) => (Number.isFinite(v) ? `${(v * 100).toFixed(0)} %` : "—");
+    $("st-area").textContent = p ? `${fmtNum(p.area_mm2, 0)} mm²` : "—";
+    $("st-reach").textContent = p ? pct(p.reachable_fraction) : "—";
+    $("st-cov").textContent = p ? pct(p.coverage) : "—";
+    $("st-len").textContent = p ? `${fmtNum(p.path_length_mm, 0)} mm` : "—";
+    $("st-time").textContent = p ? fmtDuration(p.est_time_s) : "—";
+    const ul = $("plan-warnings");
+    ul.textContent = "";
+    for (const w of (p && p.warnings) || []) ul.append(h("li", {}, w));
+    $("endo").dataset.planId = p ? p.plan_id : "";
+  }
+
+  // ---- run -----------------------------------------------------------------------------
+  $("btn-suction-start").addEventListener("click", async () => {
+    const flow = Number($("flow").value);
+    const r = await app.call("Start suction", () => app.api.post("/api/suction/start",
+      { plan_id: S.planId, flow_ml_min: flow, origin: "browser" }, { timeoutMs: 10000 }));
+    if (r) { app.log("info", `suction run ${r.run_id} started`, { kind: "suction" }); S.runId = r.run_id; }
+  });
+  const pause = () => app.command("/api/pause", "Pause");
+  const resume = () => app.command("/api/resume", "Resume");
+  $("btn-pause").addEventListener("click", pause);
+  $("btn-resume").addEventListener("click", resume);
+  $("btn-pause-2").addEventListener("click", pause);
+  $("btn-resume-2").addEventListener("click", resume);
+
+  function gates() {
+    const noPlan = !S.imageId ? "load or capture an image, then pick a region" : !S.planId ? "pick a region to plan a path first" : null;
+    const r = app.gate($("btn-suction-start"), "run", app.why("run") || noPlan);
+    app.gate($("btn-pause"), "pause"); app.gate($("btn-resume"), "resume");
+    app.gate($("btn-pause-2"), "pause"); app.gate($("btn-resume-2"), "resume");
+    $("suction-why").textContent = r ? `Start suction: ${r}` : "";
+  }
+  app.on("gates", gates);
+  gates();
+  renderCalib();
+
+  app.on("tick", (m) => {
+    const run = m.run;
+    const bar = $("suction-progress");
+    const mine = run && (run.kind === "suction" || (S.runId && run.run_id === S.runId));
+    bar.hidden = !mine;
+    if (mine) bar.value = run.progress || 0;
+  });
+}
