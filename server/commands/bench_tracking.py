@@ -45,7 +45,8 @@ def settle_to_start(rig, ctrl: TipController, traj: Trajectory, clock: ManualClo
 
 def run_trial(trajectory: Trajectory, *, mode: str = "closed", law: str = "improved", seed: int = 0,
               scenario: str = "paper", geometry: RobotGeometry = DEFAULT_GEOMETRY,
-              controller: ControllerConfig | None = None, occlusions: tuple = (), time_ticks: bool = False) -> dict:
+              controller: ControllerConfig | None = None, occlusions: tuple = (), preroll_s: float = 3.0) -> dict:
+    """One trial: settle open loop at the first node, (closed loop: hold it for preroll_s), then run."""
     clock = ManualClock()
     rig = make_sim_rig(geometry, scenario=scenario, seed=seed, clock=clock, with_endoscope=False)
     rig.open_all()
@@ -62,10 +63,13 @@ def run_trial(trajectory: Trajectory, *, mode: str = "closed", law: str = "impro
     dt = 1.0 / trajectory.rate_hz
     pts = trajectory.points_mm
     vel = np.gradient(pts, dt, axis=0) if len(pts) > 1 else np.zeros_like(pts)
-    t_start = clock.t
+    n_pre = int(round(preroll_s / dt)) if cfg.mode == "closed" else 0
+    ref = np.concatenate([np.repeat(pts[:1], n_pre, axis=0), pts])
+    ref_vel = np.concatenate([np.zeros((n_pre, 3)), vel])
+    t_start = clock.t + n_pre * dt
     gt_tip, gt_theta, cam_tip, cam_theta, tick_s, degraded = [], [], [], [], [], []
     last_seq = -1
-    for k in range(len(pts)):
+    for k in range(-n_pre, len(pts)):
         now = t_start + k * dt
         clock.t = now
         for (marker, at_s, dur_s) in occlusions:
@@ -79,10 +83,12 @@ def run_trial(trajectory: Trajectory, *, mode: str = "closed", law: str = "impro
             meas = tracker.track(frame)
             last_seq = frame.seq
         state = est.update(meas, now, model_points_mm=ctrl.model_markers_mm())
-        out = ctrl.update(pts[k], vel[k], state, now, dt)
+        out = ctrl.update(ref[k + n_pre], ref_vel[k + n_pre], state, now, dt)
         tick_s.append(time.perf_counter() - t0)
         rig.actuators.write_displacements(out.command.cables_mm)
         rig.slide.move_to(out.command.slide_mm, 30.0)
+        if k < 0:
+            continue
         gt_tip.append(gt["tip_mm"])
         gt_theta.append(gt["tip_angle_deg"])
         cam_tip.append(state.tip_mm.copy())
