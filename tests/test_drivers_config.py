@@ -1,0 +1,109 @@
+"""Hardware config: the example loads; every invalid input is a ConfigError naming the problem."""
+from __future__ import annotations
+
+import copy
+import tomllib
+
+import pytest
+
+from vertip.core.config import DEFAULT_GEOMETRY
+from vertip.core.errors import ConfigError
+from vertip.drivers.hwconfig import EXAMPLE_PATH, HardwareConfig, load_hardware_config, parse_hardware_config
+
+
+@pytest.fixture
+def data():
+    return tomllib.loads(EXAMPLE_PATH.read_text())
+
+
+def test_example_loads_with_geometry_checks():
+    cfg = load_hardware_config(EXAMPLE_PATH, DEFAULT_GEOMETRY)
+    assert isinstance(cfg, HardwareConfig)
+    assert cfg.dynamixel.servo_ids == (1, 2, 3, 4, 5, 6)
+    assert len(cfg.dynamixel.cables) == DEFAULT_GEOMETRY.n_cables
+    assert cfg.slide.travel_mm == (0.0, 80.0) and cfg.endoscope is not None
+    with pytest.raises(Exception):
+        cfg.slide.port = "x"  # frozen
+
+
+def test_optional_tables_default(data):
+    del data["endoscope"], data["camera"], data["pump"]
+    cfg = parse_hardware_config(data, DEFAULT_GEOMETRY)
+    assert cfg.endoscope is None and cfg.pump.enabled and cfg.camera.width_px == 640
+
+
+@pytest.mark.parametrize("mutate, key", [
+    (lambda d: d["dynamixel"].update(baud=1), "baud"),
+    (lambda d: d["dynamixel"]["cables"][2].update(spool_radius=10.0), "cables[2].spool_radius"),
+    (lambda d: d.update(camara={}), "camara"),
+    (lambda d: d["slide"].update(travel=[0, 80]), "slide.travel"),
+])
+def test_unknown_keys_are_reported_by_path(data, mutate, key):
+    mutate(data)
+    with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        parse_hardware_config(data)
+
+
+def test_duplicate_servo_ids(data):
+    data["dynamixel"]["cables"][4]["servo_id"] = 2
+    with pytest.raises(ConfigError, match=r"duplicate servo_id \[2\]"):
+        parse_hardware_config(data)
+
+
+@pytest.mark.parametrize("path", [("dynamixel", "cables", 0, "spool_radius_mm"), ("slide", "max_feed_mm_s"),
+                                  ("dynamixel", "cables", 5, "pretension_offset_mm")])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_values(data, path, value):
+    node = data
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    with pytest.raises(ConfigError, match="finite"):
+        parse_hardware_config(data)
+
+
+def test_non_finite_from_toml_text(tmp_path):
+    text = EXAMPLE_PATH.read_text().replace("tension_limit_ma = 400.0", "tension_limit_ma = nan", 1)
+    p = tmp_path / "hw.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match="tension_limit_ma"):
+        load_hardware_config(p)
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda d: d["dynamixel"]["cables"][0].update(direction=0), "direction"),
+    (lambda d: d["dynamixel"]["cables"][0].update(servo_id=300), "servo_id"),
+    (lambda d: d["dynamixel"]["cables"][0].update(tension_limit_ma=5000.0), "exceeds"),
+    (lambda d: d["dynamixel"].update(baud_bps=12345), "baud_bps"),
+    (lambda d: d["dynamixel"].update(return_delay_us=3), "return_delay_us"),
+    (lambda d: d["dynamixel"]["cables"][0].update(servo_id="1"), "integer"),
+    (lambda d: d["dynamixel"]["cables"][0].update(servo_id=True), "integer"),
+    (lambda d: d["slide"].update(travel_mm=[80.0, 0.0]), "travel_mm"),
+    (lambda d: d["slide"].update(travel_mm=[0.0, 1.0, 2.0]), "expected 2"),
+    (lambda d: d["slide"].pop("port"), "missing required key 'port'"),
+    (lambda d: d["pump"].update(enabled="yes"), "true/false"),
+])
+def test_invalid_values(data, mutate, match):
+    mutate(data)
+    with pytest.raises(ConfigError, match=match):
+        parse_hardware_config(data)
+
+
+def test_geometry_cross_checks(data):
+    five = copy.deepcopy(data)
+    five["dynamixel"]["cables"].pop()
+    parse_hardware_config(five)  # fine on its own
+    with pytest.raises(ConfigError, match="geometry has 6"):
+        parse_hardware_config(five, DEFAULT_GEOMETRY)
+    data["slide"]["travel_mm"] = [0.0, 120.0]
+    with pytest.raises(ConfigError, match="slide range"):
+        parse_hardware_config(data, DEFAULT_GEOMETRY)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_hardware_config(tmp_path / "missing.toml")
+    p = tmp_path / "dup.toml"
+    p.write_text('[slide]\nport = "a"\nport = "b"\n')
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        load_hardware_config(p)
