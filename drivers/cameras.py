@@ -85,6 +85,9 @@ class _PipelineSource:
 
     def start(self) -> None:
         rs, c = self._rs, self._cfg
+        found = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        if not found or (c.serial and c.serial not in found):  # fail fast: pipeline.start() waits ~15 s
+            raise RuntimeError(f"RealSense {c.serial or '(any)'} not connected; found {found}")
         self._pipe = rs.pipeline()
         rc = rs.config()
         if c.serial:

@@ -1,0 +1,44 @@
+"""`vertip doctor --hardware FILE [--emulate] [--json]` and `vertip bench drivers` end to end."""
+from __future__ import annotations
+
+import argparse
+import json
+
+from vertip.drivers.hwconfig import EXAMPLE_PATH
+from vertip.server.cli import main
+from vertip.server.commands import bench_drivers, doctor
+
+
+def test_doctor_emulated_passes_and_says_what_it_did(capsys):
+    rc = main(["doctor", "--hardware", str(EXAMPLE_PATH), "--emulate", "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert rc == 0 and report["ok"] and report["emulated"]
+    names = [c["name"] for c in report["checks"]]
+    assert names == ["config", "ports", "dynamixel", "slide", "camera", "endoscope"]
+    servos = next(c for c in report["checks"] if c["name"] == "dynamixel")["detail"]["servos"]
+    assert [s["id"] for s in servos] == [1, 2, 3, 4, 5, 6] and all(s["model"] == 1020 for s in servos)
+    assert any("/dev/ttyUSB0 ->" in a for a in report["actions"])
+    assert any("software_device" in a for a in report["actions"])
+
+
+def test_doctor_without_hardware_fails_clearly(capsys):
+    rc = main(["doctor", "--hardware", str(EXAMPLE_PATH)])
+    out = capsys.readouterr().out
+    assert rc == 1
+    assert "[FAIL] ports" in out and "/dev/ttyUSB0" in out and "some checks FAILED" in out
+
+
+def test_doctor_bad_config(tmp_path, capsys):
+    p = tmp_path / "hw.toml"
+    p.write_text(EXAMPLE_PATH.read_text().replace("[pump]", "[pump]\ncolour = 1"))
+    report = doctor.diagnose(str(p))
+    assert not report["ok"] and report["checks"][0]["name"] == "config" and "colour" in report["checks"][0]["summary"]
+
+
+def test_bench_reports_percentiles_and_ratio():
+    ns = argparse.Namespace(ticks=10, switch_interval_s=None)
+    out = bench_drivers.run(ns)
+    assert out["servos"] == 6 and out["ticks"] == 10
+    for key in ("sync_tick", "individual_tick"):
+        assert 0 < out[key]["p50_ms"] <= out[key]["p99_ms"]
+    assert out["speedup_p50"] > 0
