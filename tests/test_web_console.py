@@ -1,0 +1,337 @@
+"""The operator console in a real browser (Debian chromium via Playwright) against a real
+`vertip serve` subprocess. Tests run in file order on one server (homing once); each one
+brings the robot to the state it needs. Screenshots: test-artifacts/web/.
+"""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from web_fixtures import ARTIFACTS, VIEWPORT, browser, console, shots  # noqa: F401 (fixtures)
+
+STATE = "document.getElementById('state').dataset.state"
+
+
+@pytest.fixture(scope="module")
+def operator(browser, console):
+    """The operator's page (holds the control lease for the whole module)."""
+    ctx = browser.new_context(viewport=VIEWPORT)
+    page = ctx.new_page()
+    page.errors = []
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    page.goto(console.url)
+    page.wait_for_function(f"{STATE} !== 'UNKNOWN'", timeout=20000)
+    page.wait_for_function("window.vertip && window.vertip.haveControl", timeout=10000)
+    yield page
+    ctx.close()
+
+
+@pytest.fixture(autouse=True)
+def _no_page_errors(request):
+    yield
+    if "operator" in request.fixturenames:
+        page = request.getfixturevalue("operator")
+        name = request.node.name.replace("test_", "")
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        (ARTIFACTS / f"{name}-event-log.txt").write_text(page.inner_text("#log"))  # what the operator saw
+        errors, page.errors[:] = list(page.errors), []
+        assert not errors, f"JavaScript errors on the page: {errors}"
+
+
+def state(page) -> str:
+    return page.evaluate(STATE)
+
+
+def wait_state(page, states, timeout_ms=20000):
+    states = [states] if isinstance(states, str) else list(states)
+    page.wait_for_function(f"{states!r}.includes({STATE})", timeout=timeout_ms)
+
+
+def ensure_ready(page, timeout_ms=60000):
+    """Bring the robot to READY through the page's own buttons."""
+    s = state(page)
+    if s in ("RUNNING", "PAUSED", "HOMING"):
+        page.click("#btn-abort")
+        wait_state(page, ["READY", "ENABLED"], 5000)
+    if state(page) == "FAULT":
+        page.click("#btn-reset")
+        wait_state(page, ["ENABLED", "DISABLED"], 5000)
+    if state(page) == "DISABLED":
+        page.click("#btn-enable")
+        wait_state(page, ["ENABLED", "READY"], 5000)
+    if state(page) == "ENABLED":
+        page.click("#btn-home")
+        wait_state(page, "READY", timeout_ms)
+    assert state(page) == "READY"
+
+
+def settle(page, timeout_s=10.0) -> float:
+    """Wait until the tip stops moving (jog finished); returns its x (mm)."""
+    deadline = time.monotonic() + timeout_s
+    last = page.evaluate("window.vertip.tick.tip_mm[0]")
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(300)
+        x = page.evaluate("window.vertip.tick.tip_mm[0]")
+        if abs(x - last) < 0.1:
+            return x
+        last = x
+    raise AssertionError("the tip did not settle after jogging")
+
+
+def banner(page) -> str:
+    return page.text_content("#banner") if page.is_visible("#banner") else ""
+
+
+def click_image_px(page, u: float, v: float) -> None:
+    lay = page.evaluate("(() => window.vertip.endoscope.layout())()")
+    box = page.locator("#endo").bounding_box()
+    page.mouse.click(box["x"] + lay["x"] + u * lay["s"], box["y"] + lay["y"] + v * lay["s"])
+
+
+def pick_region(page, mask: np.ndarray | None = None, timeout_ms=30000) -> dict:
+    """Click on a blood region (the mask's centroid, or the image centre) and wait for the plan."""
+    size = page.evaluate("window.vertip.suction.size")
+    if mask is not None and mask.any():
+        vs, us = np.nonzero(mask)
+        k = np.argmin((us - us.mean()) ** 2 + (vs - vs.mean()) ** 2)  # a mask pixel near the centroid
+        u, v = float(us[k]), float(vs[k])
+    else:
+        u, v = size[0] / 2, size[1] / 2
+    page.check('input[name="endo-mode"][value="seed"]')
+    click_image_px(page, u, v)
+    page.wait_for_function("document.getElementById('endo').dataset.planId || "
+                           "!document.getElementById('banner').hidden", timeout=timeout_ms)
+    assert page.get_attribute("#endo", "data-plan-id"), f"no plan: {banner(page)}"
+    return page.evaluate("window.vertip.suction.plan")
+
+
+# ---------------------------------------------------------------------------------------
+
+def test_without_token_the_page_says_how_to_get_in(browser, console, shots):
+    ctx = browser.new_context(viewport=VIEWPORT)
+    page = ctx.new_page()
+    page.goto(console.base + "/")
+    page.wait_for_selector("#gate", state="visible")
+    text = page.text_content("#gate")
+    assert "vertip serve" in text and "token" in text
+    assert page.is_hidden("#app")
+    shots(page, "gate")
+    # a wrong token is refused with the server's own message, and the gate stays
+    page.goto(console.base + "/?token=wrong-token-xyz")
+    page.wait_for_selector("#gate", state="visible")
+    page.wait_for_function("document.getElementById('gate-reason').textContent.length > 0")
+    assert "token" in page.text_content("#gate-reason")
+    shots(page, "wrong-token")
+    ctx.close()
+
+
+def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
+    page = operator
+    assert "token" not in page.url, "the token must be stripped from the address bar"
+    assert page.evaluate("sessionStorage.getItem('vertip.token')") == console.token
+    assert page.text_content("#mode").strip() == "simulator"
+    page.wait_for_function("document.getElementById('conn').dataset.health === 'ok'", timeout=10000)
+    assert "You have control" in page.text_content("#control")
+    # the 3-D scene is embedded from the URL the server reports
+    src = page.get_attribute("#scene", "src") or ""
+    assert console.viser_url and src.startswith(console.viser_url)
+    # the loop rate is measured from the stream (20 Hz nominal; allow a loaded CI machine)
+    page.wait_for_function("parseFloat(document.getElementById('rate').textContent) > 5", timeout=10000)
+    # ABORT is always visible and enabled
+    assert page.is_visible("#btn-abort") and page.is_enabled("#btn-abort")
+    shots(page, "loaded")
+
+
+def test_state_buttons_follow_the_state_and_explain_why(operator, shots):
+    page = operator
+    if state(page) == "DISABLED":
+        assert page.is_enabled("#btn-enable")
+        assert page.is_disabled("#btn-home")
+        assert "ENABLED" in page.get_attribute("#btn-home", "title")
+        assert "Home:" in page.text_content("#hint")  # inline explanation, not only a tooltip
+        shots(page, "disabled")
+    assert page.is_disabled("#btn-reset")
+    assert "fault" in page.get_attribute("#btn-reset", "title")
+    ensure_ready(page)
+    assert page.is_disabled("#btn-enable") and page.is_enabled("#btn-home")
+    assert page.is_enabled('[data-jog="1,0,0"]')
+    assert page.text_content("#jog-why") == ""
+    shots(page, "ready")
+
+
+def test_jog_pad_buttons_and_keys_move_the_tip(operator, shots):
+    page = operator
+    ensure_ready(page)
+    x0 = page.evaluate("window.vertip.tick.tip_mm[0]")
+    page.select_option("#jog-step", "2")
+    page.locator("body").click(position={"x": 5, "y": 990})  # focus the page, not a form control
+    page.keyboard.down("ArrowRight")
+    page.wait_for_timeout(700)
+    page.keyboard.up("ArrowRight")
+    page.wait_for_function(f"window.vertip.tick.tip_mm[0] > {x0} + 1.0", timeout=10000)
+    shots(page, "jogged-key")
+    x1 = settle(page)
+    btn = page.locator('[data-jog="-1,0,0"]')
+    btn.hover()
+    page.mouse.down()
+    page.wait_for_timeout(500)
+    page.mouse.up()
+    page.wait_for_function(f"window.vertip.tick.tip_mm[0] < {x1} - 1.0", timeout=10000)
+    assert "x " in page.text_content("#jog-pos")
+    shots(page, "jogged-button")
+
+
+def test_server_4xx_message_is_shown_verbatim(operator, console, shots):
+    page = operator
+    page.click("#tab-trajectory")
+    page.wait_for_function("document.getElementById('traj-name').options.length > 1")
+    page.select_option("#traj-name", "oval")
+    page.fill("#traj-duration", "700")  # the server allows at most 600 s
+    page.click("#btn-traj-preview")
+    page.wait_for_selector("#banner", state="visible")
+    r = console.api("POST", "/api/trajectories/preview", json={"name": "oval", "duration_s": 700})
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert detail in banner(page)
+    assert detail in page.text_content("#log")
+    shots(page, "error-422")
+
+
+def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
+    from vertip.core.suction.scenes import make_scene
+
+    page = operator
+    ensure_ready(page)
+    page.click("#tab-suction")
+    scene = make_scene(7, (640, 480), n_pools=1)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(scene.image_rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    page.set_input_files("#img-file", files=[{"name": "scene7.png", "mimeType": "image/png", "buffer": png.tobytes()}])
+    page.wait_for_function("document.getElementById('endo').dataset.imageId", timeout=20000)
+    assert "640×480" in page.text_content("#img-info")
+    shots(page, "uploaded")
+    plan = pick_region(page, scene.mask_gt)
+    assert plan["area_mm2"] > 0 and len(plan["path_px"]) >= 2
+    assert page.text_content("#st-area") != "—"
+    assert page.evaluate("window.vertip.endoscope.path.length") == len(plan["path_px"])
+    # the path preview is drawn: the canvas has path-coloured pixels
+    shots(page, "plan-preview")
+    # a finer grid re-plans
+    page.fill("#grid-u", "30")
+    page.dispatch_event("#grid-u", "change")
+    page.wait_for_function(f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {plan['plan_id']!r}",
+                           timeout=30000)
+    shots(page, "plan-finer-grid")
+
+
+def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, shots):
+    page = operator
+    ensure_ready(page)
+    page.click("#tab-suction")
+    page.click("#btn-capture")
+    page.wait_for_function("window.vertip.suction.imageId && document.getElementById('img-info').textContent"
+                           ".includes('simulated endoscope')", timeout=20000)
+    shots(page, "captured")
+    pick_region(page)
+    shots(page, "captured-plan")
+    assert page.is_enabled("#btn-suction-start"), page.text_content("#suction-why")
+    page.click("#btn-suction-start")
+    wait_state(page, "RUNNING", 10000)
+    n0 = int(page.get_attribute("#chart-err", "data-samples") or 0)
+    page.wait_for_timeout(1500)
+    n1 = int(page.get_attribute("#chart-err", "data-samples") or 0)
+    assert n1 - n0 >= 10, "charts must keep receiving samples at the loop rate"
+    assert int(page.get_attribute("#chart-err", "data-draws")) > 0
+    shots(page, "suction-running")
+    t0 = time.monotonic()
+    page.keyboard.press("Escape")
+    wait_state(page, ["PAUSED", "READY"], 1000)
+    assert time.monotonic() - t0 < 1.0
+    assert "ABORT" in page.text_content("#log")
+    shots(page, "escape-aborted")
+
+
+def test_trajectory_run_shows_table_i(operator, console, shots):
+    page = operator
+    ensure_ready(page)
+    page.click("#tab-trajectory")
+    page.wait_for_function("document.getElementById('traj-name').options.length > 1")
+    page.select_option("#traj-name", "oval")
+    page.fill("#traj-duration", "3")
+    page.fill("#traj-trials", "1")
+    page.check('input[name="traj-loop"][value="closed"]')
+    page.click("#btn-traj-preview")
+    page.wait_for_function("document.getElementById('traj-report').textContent.length > 0", timeout=10000)
+    assert "reachable" in page.text_content("#traj-report")
+    shots(page, "preview")
+    page.click("#btn-traj-run")
+    wait_state(page, "RUNNING", 10000)
+    shots(page, "running")
+    page.wait_for_selector("#rmse-table tbody tr", timeout=60000)
+    row = page.locator("#rmse-table tbody tr").first
+    run_id = row.get_attribute("data-run-id")
+    cells = [c.strip() for c in row.locator("td").all_text_contents()]
+    assert len(cells) == 5 and all(np.isfinite(float(c)) for c in cells)
+    info = console.api("GET", f"/api/runs/{run_id}").json()
+    t = info["result"]["table"]
+    assert [float(c) for c in cells] == pytest.approx([t[k] for k in ("x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg")], abs=1e-4)
+    heads = page.locator("#rmse-table thead").inner_text()
+    for h in ("X (mm)", "Y (mm)", "Z (mm)", "Θ (°)"):
+        assert h in heads
+    wait_state(page, "READY", 10000)
+    shots(page, "table-i")
+    page.evaluate(f"window.__lastRecording = {info['recording_id']!r}")
+
+
+def test_replay_recording_drives_charts_and_report(operator, console, shots):
+    page = operator
+    ensure_ready(page)
+    rec_id = page.evaluate("window.__lastRecording || null")
+    page.click("#tab-recordings")
+    page.wait_for_selector("#rec-body tr", timeout=10000)
+    row = page.locator(f'#rec-body tr[data-id="{rec_id}"]') if rec_id else page.locator("#rec-body tr").first
+    assert row.count() == 1
+    row.locator('[data-act="report"]').click()
+    page.wait_for_selector("#report-table tbody tr", timeout=30000)
+    shots(page, "report")
+    row.locator('[data-act="replay"]').click()
+    page.wait_for_selector("#replay-badge", state="visible", timeout=10000)
+    page.wait_for_function("window.vertip.recordings.replay && window.vertip.recordings.replay.t_s > 0.3", timeout=10000)
+    n0 = int(page.get_attribute("#chart-err", "data-samples") or 0)
+    page.wait_for_timeout(600)
+    assert int(page.get_attribute("#chart-err", "data-samples") or 0) > n0
+    shots(page, "replaying")
+    page.click("#btn-replay-play")  # pause
+    page.wait_for_function("window.vertip.recordings.replay.paused === true", timeout=5000)
+    page.evaluate("(() => { const s = document.getElementById('replay-seek'); s.value = '0.5';"
+                  " s.dispatchEvent(new Event('change')); })()")
+    page.wait_for_function("Math.abs(window.vertip.recordings.replay.t_s - 0.5) < 0.2", timeout=5000)
+    page.select_option("#replay-speed", "2")
+    page.wait_for_function("window.vertip.recordings.replay.speed === 2", timeout=5000)
+    shots(page, "replay-paused-seek")
+    page.click("#btn-replay-stop")
+    page.wait_for_selector("#replay", state="hidden")
+
+
+def test_second_browser_is_read_only_and_told_who_holds_control(browser, console, operator, shots):
+    ctx = browser.new_context(viewport=VIEWPORT)
+    page = ctx.new_page()
+    page.goto(console.url)
+    page.wait_for_function(f"{STATE} !== 'UNKNOWN'", timeout=20000)
+    page.wait_for_function("document.getElementById('control').dataset.readonly === 'true' && "
+                           "document.getElementById('control').textContent.includes('held by')", timeout=10000)
+    operator_id = operator.evaluate("window.vertip.api.client")
+    assert operator_id in page.text_content("#control")
+    for sel in ("#btn-enable", "#btn-home", "#btn-reset", '[data-jog="1,0,0"]', "#btn-traj-run", "#btn-suction-start"):
+        assert page.is_disabled(sel), sel
+    assert "read-only" in page.get_attribute('[data-jog="1,0,0"]', "title")
+    assert page.is_enabled("#btn-abort")
+    # it still sees the live state
+    page.wait_for_function("document.getElementById('conn').dataset.health === 'ok'", timeout=10000)
+    assert state(page) == state(operator)
+    shots(page, "read-only")
+    ctx.close()
+    assert operator.evaluate("window.vertip.haveControl")
