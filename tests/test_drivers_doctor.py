@@ -36,9 +36,43 @@ def test_doctor_bad_config(tmp_path, capsys):
 
 
 def test_bench_reports_percentiles_and_ratio():
-    ns = argparse.Namespace(ticks=10, switch_interval_s=None)
+    ns = argparse.Namespace(ticks=10, switch_interval_s=None, latency_timer_ms=60)
     out = bench_drivers.run(ns)
     assert out["servos"] == 6 and out["ticks"] == 10
     for key in ("sync_tick", "individual_tick"):
         assert 0 < out[key]["p50_ms"] <= out[key]["p99_ms"]
     assert out["speedup_p50"] > 0
+
+
+def test_hardware_rig_runs_a_tick_on_the_emulated_rig():
+    import numpy as np
+
+    from vertip.core.config import DEFAULT_GEOMETRY
+    from vertip.drivers.emulators.rig import EmulatedRig
+    from vertip.drivers.hardware import make_hardware_rig
+    from vertip.drivers.hwconfig import load_hardware_config
+
+    with EmulatedRig(load_hardware_config(EXAMPLE_PATH)) as emu:
+        rig = make_hardware_rig(emu.config, DEFAULT_GEOMETRY, camera_source_factory=emu.camera_factory)
+        assert rig.mode == "hardware" and len(rig.devices()) == 5
+        opened = []
+        try:
+            for d in rig.devices():
+                d.open()
+                opened.append(d)
+            rig.actuators.zero_here()
+            rig.actuators.set_torque(True)
+            sent = rig.actuators.write_displacements(np.full(6, 0.5))
+            assert np.allclose(sent, 0.5, atol=0.02)
+            assert rig.actuators.read().torque_on
+            rig.slide.home()  # GRBL powers up locked: no M8 before homing
+            import time
+            deadline = time.monotonic() + 3.0
+            while rig.slide.state().status != "idle" and time.monotonic() < deadline:
+                time.sleep(0.01)
+            rig.pump.set(True)
+            assert emu.grbl.coolant
+        finally:
+            for d in reversed(opened):
+                d.close()
+        assert not emu.grbl.coolant and not any(s.torque_on for s in emu.bus.servos.values())

@@ -65,6 +65,20 @@ def test_protocol_crc_and_stuffing_match_the_sdk():
     assert crc16(pkt[:-2]) == pkt[-2] | pkt[-1] << 8
 
 
+def test_stuffed_status_packets_decode_through_the_sdk(dxl_cfg, emu):
+    # current -1 (FF FF) then velocity -3 (FD FF FF FF): the status must carry FF FF FD FD
+    emu.servo(2).present_override = {126: (2, -1), 128: (4, -3), 132: (4, 0x00FDFFFF)}
+    with _bus(dxl_cfg, emu) as bus:
+        raw = bus.read_raw()
+        assert raw.current_units[1] == -1 and raw.velocity_units[1] == -3
+        assert raw.position_ticks[1] == 0x00FDFFFF
+        assert bus.stats["corrupt"] == 0
+        goals = np.array([0, -131073, 0, 0, 0, 0])  # 0xFFFDFFFF: the instruction itself needs stuffing
+        bus.write_goal_ticks(goals)
+        time.sleep(0.05)
+        assert emu.servo(2).get(Reg.GOAL_POSITION, 4, signed=True) == -131073
+
+
 def test_implements_interface(dxl_cfg):
     assert isinstance(DynamixelCables(dxl_cfg, DEFAULT_GEOMETRY), CableActuators)
 

@@ -122,6 +122,8 @@ class ServoModel:
         self.silent = False
         self.vanished = False
         self.jammed = False
+        self.present_override: dict[int, tuple[int, int]] = {}
+        """addr -> (size, value) forced into the present-value registers (wire-format tests)."""
         self._sync_present()
 
     # raw table access
@@ -151,6 +153,8 @@ class ServoModel:
         self._put(132, 4, int(round(self.position_ticks)))
         self._put(140, 4, int(round(self.position_ticks)))
         self._put(122, 1, 1 if abs(self.velocity_ticks_s) > 1.0 else 0)
+        for addr, (size, value) in getattr(self, "present_override", {}).items():
+            self._put(addr, size, value)
 
     def write(self, addr: int, data: bytes) -> int:
         """Apply a write; returns the status error code (0 = ok)."""

@@ -21,6 +21,9 @@ from .dxl_bus import DynamixelBusEmulator, ServoModel
 from .grbl import GrblEmulator
 
 
+EMULATOR_LATENCY_TIMER_MS = 40
+
+
 def bus_emulator_for(dxl: DynamixelConfig, *, taut_mm: float | None = 1.5, configured: bool = True,
                      **servo_kw) -> DynamixelBusEmulator:
     """A servo bus matching ``dxl``; each cable's slack ends ``taut_mm`` of pulling from tick 0."""
@@ -45,6 +48,11 @@ class EmulatedRig:
         self.grbl = GrblEmulator(settings={102: float(s.steps_per_mm), 132: float(span)})
         self._tmp = Path(tempfile.mkdtemp(prefix="vertip-emu-"))
         self.config = config.with_ports(dynamixel_port=self.bus.port, slide_port=self.grbl.port)
+        if dxl.sdk_latency_timer_ms < EMULATOR_LATENCY_TIMER_MS:  # the emulator shares our CPU: allow for scheduling
+            self.config = dataclasses.replace(self.config, dynamixel=dataclasses.replace(
+                self.config.dynamixel, sdk_latency_timer_ms=EMULATOR_LATENCY_TIMER_MS))
+            self.actions.append(f"dynamixel.sdk_latency_timer_ms {dxl.sdk_latency_timer_ms} -> "
+                                f"{EMULATOR_LATENCY_TIMER_MS} (emulator runs in this process)")
         self.actions.append(f"started Dynamixel Protocol 2.0 bus emulator on {self.bus.port} "
                             f"(servo ids {list(dxl.servo_ids)}, XM430-W350, mode 5); dynamixel.port "
                             f"{dxl.port} -> {self.bus.port}")

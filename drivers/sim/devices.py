@@ -97,7 +97,7 @@ class SimCableActuators(_Device):
 class SimSlide(_Device):
     """GRBL-like insertion slide: homing required, soft travel limits, feed-rate bound."""
 
-    def __init__(self, world: SimWorld, *, max_feed_mm_s: float = 30.0, homing_feed_mm_s: float = 15.0):
+    def __init__(self, world: SimWorld, *, max_feed_mm_s: float = 50.0, homing_feed_mm_s: float = 15.0):
         super().__init__(world)
         g = world.geometry
         self.travel_mm = (g.slide_min_mm, g.slide_max_mm)

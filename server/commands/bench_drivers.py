@@ -8,6 +8,7 @@ with its latency timer at 1 ms; the ratio is the point.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -16,6 +17,8 @@ import numpy as np
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ticks", type=int, default=300, help="ticks per variant")
+    p.add_argument("--latency-timer-ms", type=int, default=None,
+                   help="SDK LATENCY_TIMER (packet timeout ~2x+2 ms); default: the example config's")
     p.add_argument("--switch-interval-s", type=float, default=None,
                    help="sys.setswitchinterval while timing (default: leave Python's 5 ms)")
 
@@ -38,6 +41,8 @@ def run(args: argparse.Namespace) -> dict:
     if args.switch_interval_s:
         sys.setswitchinterval(args.switch_interval_s)
     cfg = load_hardware_config(EXAMPLE_PATH, g)
+    if args.latency_timer_ms:
+        cfg = dataclasses.replace(cfg, dynamixel=dataclasses.replace(cfg.dynamixel, sdk_latency_timer_ms=args.latency_timer_ms))
     try:
         with EmulatedRig(cfg) as rig, DynamixelCables(rig.config.dynamixel, g) as bus:
             bus.zero_here()

@@ -69,7 +69,7 @@ def diagnose(path: str, *, emulate: bool = False) -> dict[str, Any]:
     finally:
         if rig is not None:
             rig.stop()
-            report["actions"].append("stopped the emulators")
+            report["emulators_stopped"] = True
     report["ok"] = all(c["ok"] for c in checks)
     return report
 
@@ -167,6 +167,8 @@ def _print_text(report: dict, out) -> None:
         for s in c["detail"].get("servos", []):
             out.write(f"         servo {s['id']:>3}: fw {s['firmware']}, pos {s['position_ticks']} ticks, "
                       f"{s['current_ma']} mA, {s['temperature_c']:.0f} C, {s['voltage_v']} V, hw error {s['hardware_error']}\n")
+    if report.get("emulators_stopped"):
+        out.write("  emulate: stopped the emulators\n")
     out.write("all checks passed\n" if report["ok"] else "some checks FAILED\n")
 
 
