@@ -94,6 +94,14 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
                 loop.tick_listeners.append(context.scene.push_tick)
             except Exception as exc:  # the console works without the 3-D view; say why
                 loop.events.append({"t_s": 0.0, "level": "warning", "kind": "viser", "message": f"viser off: {exc}"})
+        if rig.mode == "sim" and getattr(rig, "endoscope", None) is not None and hasattr(rig, "ground_truth") \
+                and hasattr(rig.endoscope, "mm_per_px"):
+            try:
+                from vertip.server.sim_pool import SimPool
+                context.pool = SimPool(loop)
+                loop.tick_listeners.append(context.pool.on_tick)
+            except Exception as exc:
+                loop.events.append({"t_s": 0.0, "level": "warning", "kind": "pool", "message": f"no sim pool: {exc}"})
         await loop.start()
         try:
             yield

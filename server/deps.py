@@ -22,6 +22,7 @@ class AppContext:
     suction: Any = None
     executor: Any = None  # planning executor
     viser_url: str | None = None
+    pool: Any = None  # simulator blood pool (sim only)
 
 
 def ctx(request: Request) -> AppContext:

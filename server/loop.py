@@ -176,6 +176,7 @@ class ControlLoop:
     # ---------------------------------------------------------------- one tick
     def tick_sync(self, now: float) -> tuple[str, dict[str, Any]]:
         c0 = time.perf_counter()
+        self._wall_start = time.time()
         dt = self.cfg.period_s
         self.tick_n += 1
         self._tick_events = []
@@ -597,7 +598,7 @@ class ControlLoop:
             rid = trial = phase = t_run = None
             sample = False
         rec: dict[str, Any] = {
-            "type": "tick", "tick": self.tick_n, "t_s": round(now - self.t0, 6), "wall_s": time.time(),
+            "type": "tick", "tick": self.tick_n, "t_s": round(now - self.t0, 6), "wall_s": self._wall_start,
             "state": self.state.value, "run_id": rid, "trial": trial, "phase": phase,
             "run_t_s": None if t_run is None else round(t_run, 6), "sample": sample,
             "error_mm": err, "theta_deg": None if ts is None else float(ts.tip_angle_deg),
@@ -661,7 +662,11 @@ class ControlLoop:
         p = np.asarray(self.periods_ms, float)
         c = np.asarray(self.computes_ms, float)
         pct = lambda a, q: float(np.percentile(a, q)) if a.size else None
+        a = np.asarray(self.abort_latency_ms, float)
+        err = np.abs(p - 1e3 * self.cfg.period_s)
         return {"rate_hz": self.cfg.rate_hz, "period_ms_p50": pct(p, 50), "period_ms_p99": pct(p, 99),
+                "period_err_ms_p99": pct(err, 99), "abort_ms_p50": pct(a, 50), "abort_ms_p99": pct(a, 99),
+                "ticks": self.tick_n,
                 "period_ms_max": float(p.max()) if p.size else None, "compute_ms_p50": pct(c, 50),
                 "compute_ms_p99": pct(c, 99), "overruns": self.overruns, "missed_ticks": self.missed_ticks}
 

@@ -94,6 +94,9 @@ async def capture(c: AppContext = Depends(ctx), _=Depends(require_control)):
     if frame is None:
         raise DeviceError("the endoscope has not delivered a frame yet; retry in a second")
     calib = getattr(rig, "endoscope_homography", None)
+    if calib is None and rig.mode == "sim" and hasattr(cam, "mm_per_px"):
+        from vertip.server.suction_adapter import sim_endoscope_homography
+        calib = sim_endoscope_homography(cam, c.config.geometry.work_plane_z_mm)
     iid = store(c).add_image(np.ascontiguousarray(frame.color_rgb), "endoscope", calib)
     return {"image_id": iid, "width": int(frame.color_rgb.shape[1]), "height": int(frame.color_rgb.shape[0]),
             "calibrated": calib is not None}
@@ -128,14 +131,14 @@ async def calibration(body: CalibrationRequest, c: AppContext = Depends(ctx), _=
     mm = np.asarray([p[:2] for p in body.rcm_mm], float)
     if any(len(p) not in (2, 3) for p in body.rcm_mm) or not np.all(np.isfinite(mm)):
         raise InvalidInputError("rcm_mm entries must be [x, y] or [x, y, z] finite numbers")
-    from vertip.core.suction import homography as hmod  # suction engineer's module
-    result = hmod.fit_homography(px, mm)
+    from vertip.core.suction import fit_homography
+    result = await _in_executor(c, fit_homography, px, mm)
     s = store(c)
     targets = [s.image(body.image_id)] if body.image_id else list(s.images.values())
     for im in targets:
         im["calibration"] = result
-    return {"reprojection_error_px": float(getattr(result, "reprojection_error_px", np.nan)),
-            "homography": np.asarray(getattr(result, "h", getattr(result, "matrix", np.eye(3)))).tolist(),
+    return {"reprojection_error_px": float(result.rms_px), "reprojection_max_px": float(result.max_px),
+            "transfer_error_mm": float(result.rms_mm), "homography": np.asarray(result.H).tolist(),
             "applied_to": [k for k, v in s.images.items() if v in targets]}
 
 
@@ -152,7 +155,21 @@ async def plan(body: PlanRequest, c: AppContext = Depends(ctx)):
         s.plans.pop(next(iter(s.plans)))
     if c.scene is not None and plan_d.get("path_rcm_mm"):
         c.scene.set_suction(np.asarray(plan_d["path_rcm_mm"]), plan_d.get("region_rcm_mm"))
-    return {k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")}
+    return _jsonable({k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")})
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {k: _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        return float(o) if np.isfinite(o) else None
+    if isinstance(o, (np.integer, np.bool_)):
+        return o.item()
+    return o
 
 
 @router.post("/start", status_code=201)

@@ -38,7 +38,7 @@ def settle_to_start(rig, ctrl: TipController, traj: Trajectory, clock: ManualClo
     """Open-loop move to the first node and let the body settle (the paper starts each trial there)."""
     out = ctrl.update(traj.points_mm[0], None, None, clock.t, 0.05)
     rig.actuators.write_displacements(out.command.cables_mm)
-    rig.slide.move_to(out.command.slide_mm, 30.0)
+    rig.slide.move_to(out.command.slide_mm, 50.0)
     clock.t += settle_s
     rig.world.advance()
 
@@ -86,7 +86,7 @@ def run_trial(trajectory: Trajectory, *, mode: str = "closed", law: str = "impro
         out = ctrl.update(ref[k + n_pre], ref_vel[k + n_pre], state, now, dt)
         tick_s.append(time.perf_counter() - t0)
         rig.actuators.write_displacements(out.command.cables_mm)
-        rig.slide.move_to(out.command.slide_mm, 30.0)
+        rig.slide.move_to(out.command.slide_mm, 50.0)
         if k < 0:
             continue
         gt_tip.append(gt["tip_mm"])

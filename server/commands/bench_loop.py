@@ -1,0 +1,215 @@
+"""Control loop under load: period, missed ticks, compute, abort and telemetry latency.
+
+Starts `vertip serve` (simulated rig, viser on) in a child process on a free loopback port,
+then from this process: keeps a trajectory run going (aborting and restarting it to measure
+abort latency), 20 telemetry WebSocket clients, 100 status requests per second and one
+suction upload + plan of a 4K image. Bounded in time and counts; loopback only.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+TOKEN = "bench-loop-token"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--rates", default="20,100", help="loop rates to test, Hz (comma separated)")
+    p.add_argument("--duration", type=float, default=12.0, help="measurement seconds per rate")
+    p.add_argument("--clients", type=int, default=20, help="telemetry WebSocket clients")
+    p.add_argument("--status-rps", type=float, default=100.0, help="status requests per second")
+    p.add_argument("--no-suction", action="store_true", help="skip the 4K suction plan")
+    p.add_argument("--no-viser", action="store_true", help="run the console without the 3-D scene")
+
+
+def _pct(a, q):
+    a = np.asarray(a, float)
+    return round(float(np.percentile(a, q)), 3) if a.size else None
+
+
+def _png_4k() -> bytes:
+    import cv2
+
+    try:
+        from vertip.core.suction.scenes import make_scene
+
+        rgb = make_scene(7, size=(3840, 2160)).image_rgb
+    except Exception:  # scene generator missing or changed: a synthetic red blob on tissue
+        rgb = np.full((2160, 3840, 3), (200, 140, 120), np.uint8)
+        cv2.circle(rgb, (1900, 1100), 500, (120, 10, 10), -1)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return png.tobytes()
+
+
+def _start_server(rate_hz: float, rec_dir: str, viser: bool):
+    cmd = [sys.executable, "-m", "vertip.server.cli", "serve", "--port", "0", "--rate-hz", str(rate_hz),
+           "--token", TOKEN, "--recordings", rec_dir]
+    if not viser:
+        cmd.append("--no-viser")
+    err = open(os.path.join(rec_dir, "server.stderr"), "w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+    line = proc.stdout.readline()
+    m = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=", line)
+    if not m:
+        proc.kill()
+        raise RuntimeError(f"console did not start: {line!r}")
+    return proc, m.group(1)
+
+
+async def _bench_rate(rate_hz: float, args, png: bytes | None) -> dict:
+    import httpx
+    from websockets.asyncio.client import connect
+
+    rec_dir = tempfile.mkdtemp(prefix="vertip-bench-")
+    proc, base = _start_server(rate_hz, rec_dir, not args.no_viser)
+    ws_base = base.replace("http", "ws")
+    hdr = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "bench"}
+    out: dict = {"rate_hz": rate_hz}
+    try:
+        async with httpx.AsyncClient(base_url=base, headers=hdr, timeout=30.0,
+                                     limits=httpx.Limits(max_connections=40)) as c:
+            await c.post("/api/control/acquire", json={"client_id": "bench"})
+            await c.post("/api/enable")
+            await c.post("/api/home")
+            for _ in range(400):
+                if (await c.get("/api/status")).json()["state"] == "READY":
+                    break
+                await asyncio.sleep(0.05)
+            stop = asyncio.Event()
+            lat_ms: list[float] = []
+            ticks: list[dict] = []
+            gaps = [0]
+
+            async def ws_client(i: int):
+                async with connect(f"{ws_base}/api/telemetry?token={TOKEN}", max_queue=64) as ws:
+                    last = None
+                    while not stop.is_set():
+                        try:
+                            raw = await asyncio.wait_for(ws.recv(), 1.0)
+                        except asyncio.TimeoutError:
+                            continue
+                        t_recv = time.time()
+                        m = json.loads(raw)
+                        if m.get("type") != "tick" or m.get("replay"):
+                            continue
+                        lat_ms.append((t_recv - m["wall_s"]) * 1e3)
+                        if last is not None and m["tick"] > last + 1:
+                            gaps[0] += m["tick"] - last - 1
+                        last = m["tick"]
+                        if i == 0:
+                            ticks.append(m)
+                        if i == 0 and len(ticks) % 10 == 0:
+                            await ws.send(json.dumps({"type": "heartbeat", "client_id": "bench"}))
+
+            status_ms: list[float] = []
+
+            async def status_load():
+                period = 1.0 / args.status_rps
+                nxt = time.monotonic()
+                pending = set()
+                while not stop.is_set():
+                    async def one():
+                        t0 = time.perf_counter()
+                        await c.get("/api/status")
+                        status_ms.append((time.perf_counter() - t0) * 1e3)
+                    pending.add(asyncio.create_task(one()))
+                    pending = {p for p in pending if not p.done()}
+                    nxt += period
+                    await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+                await asyncio.gather(*pending, return_exceptions=True)
+
+            abort_rt_ms: list[float] = []
+            runs = [0]
+
+            async def run_driver():
+                while not stop.is_set():
+                    r = await c.post("/api/runs", json={"name": "oval", "duration_s": 20.0})
+                    if r.status_code != 201:
+                        await asyncio.sleep(0.2)
+                        continue
+                    runs[0] += 1
+                    await asyncio.sleep(2.0)
+                    t0 = time.perf_counter()
+                    r = await c.post("/api/abort", json={"reason": "bench"})
+                    abort_rt_ms.append((time.perf_counter() - t0) * 1e3)
+                    await asyncio.sleep(0.1)
+
+            suction: dict = {}
+
+            async def suction_job():
+                if png is None:
+                    return
+                await asyncio.sleep(1.0)
+                t0 = time.perf_counter()
+                r = await c.post("/api/suction/image", files={"file": ("scene4k.png", png, "image/png")})
+                suction["upload_status"] = r.status_code
+                suction["upload_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+                if r.status_code == 201:
+                    iid = r.json()["image_id"]
+                    t0 = time.perf_counter()
+                    r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [1900, 1100]})
+                    suction["plan_status"] = r.status_code
+                    suction["plan_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+
+            st0 = (await c.get("/api/status")).json()["loop"]
+            clients = [asyncio.create_task(ws_client(i)) for i in range(args.clients)]
+            tasks = clients + [asyncio.create_task(status_load()), asyncio.create_task(run_driver()),
+                               asyncio.create_task(suction_job())]
+            await asyncio.sleep(args.duration)
+            stop.set()
+            await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 30.0)
+            st1 = (await c.get("/api/status")).json()["loop"]
+            await c.post("/api/abort", json={"reason": "bench end"})
+        periods = [t["loop"]["period_ms"] for t in ticks if t["loop"]["period_ms"] is not None]
+        compute = [t["loop"]["compute_ms"] for t in ticks]
+        nominal = 1e3 / rate_hz
+        err = np.abs(np.asarray(periods) - nominal)
+        out.update({
+            "ticks_observed": len(ticks),
+            "period_ms": {"p50": _pct(periods, 50), "p99": _pct(periods, 99),
+                          "max": round(max(periods), 3) if periods else None},
+            "period_error_ms": {"p99": _pct(err, 99), "max": round(float(err.max()), 3) if err.size else None},
+            "missed_ticks": st1["missed_ticks"] - st0["missed_ticks"],
+            "overruns": st1["overruns"] - st0["overruns"],
+            "compute_ms": {"p50": _pct(compute, 50), "p99": _pct(compute, 99),
+                           "max": round(max(compute), 3) if compute else None},
+            "abort_latency_ms": {"server_p50": st1.get("abort_ms_p50"), "server_p99": st1.get("abort_ms_p99"),
+                                 "rest_roundtrip_p50": _pct(abort_rt_ms, 50), "rest_roundtrip_p99": _pct(abort_rt_ms, 99),
+                                 "n": len(abort_rt_ms), "tick_ms": round(nominal, 3)},
+            "telemetry_latency_ms": {"p50": _pct(lat_ms, 50), "p99": _pct(lat_ms, 99), "n": len(lat_ms),
+                                     "clients": args.clients, "gaps_ticks": gaps[0]},
+            "status_requests": {"n": len(status_ms), "p50_ms": _pct(status_ms, 50), "p99_ms": _pct(status_ms, 99)},
+            "runs_started": runs[0],
+            "suction": suction or None,
+        })
+        out["targets_20hz"] = None
+        if abs(rate_hz - 20.0) < 1e-9:
+            out["targets_20hz"] = {
+                "period_error_p99_le_5ms": bool(out["period_error_ms"]["p99"] is not None and out["period_error_ms"]["p99"] <= 5.0),
+                "no_missed_ticks": out["missed_ticks"] == 0,
+                "abort_within_one_tick": bool(st1.get("abort_ms_p99") is not None and st1["abort_ms_p99"] <= nominal),
+                "telemetry_p99_le_30ms": bool(out["telemetry_latency_ms"]["p99"] is not None
+                                              and out["telemetry_latency_ms"]["p99"] <= 30.0),
+            }
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return out
+
+
+def run(args) -> dict:
+    rates = [float(r) for r in str(args.rates).split(",") if r.strip()]
+    png = None if args.no_suction else _png_4k()
+    results = [asyncio.run(_bench_rate(r, args, png)) for r in rates]
+    return {"bench": "loop", "duration_s_per_rate": args.duration, "cpus": os.cpu_count(), "results": results}

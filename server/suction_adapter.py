@@ -1,0 +1,90 @@
+"""Adapts vertip.core.suction (planning, level following) to the console's runs and JSON."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from vertip.core.config import RobotGeometry
+from vertip.core.errors import InvalidInputError
+from vertip.server.runs import RunSpec
+
+INITIAL_HEIGHT_MM = 3.0  # assumed liquid height (a monocular image cannot see it)
+
+
+def sim_endoscope_homography(endoscope: Any, work_plane_z_mm: float):
+    """The sim endoscope's exact image->plane map (u = cx + x/s, v = cy + y/s)."""
+    from vertip.core.suction import PlaneHomography
+
+    k, s = endoscope.intrinsics, float(endoscope.mm_per_px)
+    h = np.array([[s, 0.0, -k.cx * s], [0.0, s, -k.cy * s], [0.0, 0.0, 1.0]])
+    return PlaneHomography(h)
+
+
+def make_plan(geometry: RobotGeometry, image: dict[str, Any], body: Any) -> dict[str, Any]:
+    from vertip.core.suction import Polygon, Seed, plan_suction
+
+    region = None
+    if body.seed_px is not None and body.polygon_px is not None:
+        raise InvalidInputError("give seed_px or polygon_px, not both")
+    if body.seed_px is not None:
+        region = Seed(float(body.seed_px[0]), float(body.seed_px[1]))
+    elif body.polygon_px is not None:
+        region = Polygon(tuple((float(u), float(v)) for u, v in body.polygon_px))
+    hom = image.get("calibration")
+    kw: dict[str, Any] = {}
+    if body.grid is not None:
+        if min(body.grid) < 1 or max(body.grid) > 400:
+            raise InvalidInputError(f"grid must be (U, V) within 1..400, got {list(body.grid)}")
+        kw["grid"] = tuple(int(g) for g in body.grid)
+    plan = plan_suction(image["rgb"], region=region, homography=hom, geometry=geometry,
+                        method="paper" if body.method == "paper" else "robust",
+                        allow_uncalibrated=hom is None, initial_height_mm=INITIAL_HEIGHT_MM, **kw)
+    d = plan.to_dict()
+    warnings = list(d.get("warnings", []))
+    if hom is None:
+        warnings.append("image is not calibrated to the work surface: pixel preview only; "
+                        "POST /api/suction/calibration with >= 4 points before starting suction")
+    d.update(area_mm2=plan.region_area_mm2, est_time_s=plan.estimated_time_s, warnings=warnings,
+             mask=np.asarray(plan.mask), _plan=plan)
+    if plan.path_rcm_mm is not None:
+        xy = np.asarray(plan.path_rcm_mm)[:, :2]
+        d["region_rcm_mm"] = None
+        if hom is not None:
+            ys, xs = np.nonzero(plan.mask[::8, ::8])
+            if len(xs):
+                uv = np.column_stack([xs * 8.0, ys * 8.0])
+                pm = hom.to_plane(uv)
+                d["region_rcm_mm"] = np.column_stack([pm, np.full(len(pm), geometry.work_plane_z_mm)])
+        del xy
+    return d
+
+
+def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any, client_id: str) -> RunSpec:
+    from vertip.core.suction import tip_depth_setpoint
+
+    plan = plan_d["_plan"]
+    path = np.asarray(plan.robot_path_mm(), float)  # CalibrationRequiredError (422) when uncalibrated
+    t = np.asarray(plan.path_t_s, float)
+    if body.speed_mm_s is not None and plan.tip_speed_mm_s:
+        t = t * float(plan.tip_speed_mm_s) / float(body.speed_mm_s)
+    keep = np.concatenate([[True], np.diff(t) > 1e-6])
+    path, t = path[keep], t[keep] - t[0]
+    if len(path) < 2:
+        raise InvalidInputError("the suction path has fewer than 2 distinct points; pick a larger region")
+    area = float(plan.region_area_mm2 or 0.0)
+    zp = geometry.work_plane_z_mm
+    flow, depth = float(body.flow_ml_min), float(body.depth_mm)
+
+    def z_offset(t_s: float) -> float:
+        sp = tip_depth_setpoint(work_plane_z_mm=zp, initial_height_mm=INITIAL_HEIGHT_MM, area_mm2=max(area, 1e-6),
+                                elapsed_s=max(0.0, t_s), flow_ml_min=flow, depth_mm=depth)
+        return float(sp.tip_z_mm - zp)
+
+    pts = path.copy()
+    pts[:, 2] = zp
+    return RunSpec(kind="suction", name="suction", t_s=t, points_mm=pts, duration_s=float(t[-1]), trials=1,
+                   loop="closed", origin=body.origin, client_id=client_id, pump=True, z_offset_fn=z_offset,
+                   meta={"plan": {k: plan_d.get(k) for k in ("plan_id", "image_id", "area_mm2", "coverage",
+                                                             "reachable_fraction", "path_length_mm", "est_time_s")},
+                         "flow_ml_min": flow, "depth_mm": depth})
