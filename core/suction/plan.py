@@ -22,6 +22,7 @@ from .image import DEFAULT_MAX_PIXELS, as_rgb_uint8, downscale, to_orig_px, to_w
 from .planning import coverage_fraction, plan_coverage
 from .regions import Polygon, RegionSpec, Seed, select_region
 from .segmentation import DEFAULT_PARAMS, SegmentParams, segment_blood
+from .timing import time_path
 
 MAX_RASTER_PX = 1_500_000
 
@@ -295,20 +296,16 @@ def _plan_metric(picked, full_mask, sxy, scale, hom: PlaneHomography, geometry: 
     pieces = np.unique(cp.piece[cp.piece >= 0]) if suck.any() else np.array([0])
     t_empty = level.time_to_empty_s(area_mm2, initial_height_mm, flow_ml_min)
     speed = float(np.clip(suck_len / t_empty if t_empty > 0 else v_max, v_min, v_max))
-    t = np.concatenate([[0.0], np.cumsum(seg) / speed])
-    tip_z = np.empty(len(xy))
-    owner = cp.piece.copy()
-    owner[owner < 0] = cp.piece[np.minimum(np.arange(len(xy)) + 1, len(xy) - 1)][owner < 0]
+    piece_area = {}
     for p in pieces:
-        idx = np.flatnonzero(owner == p)
-        first = idx[0]
+        first = int(np.flatnonzero(cp.piece == p)[0])
         i0 = int(np.clip(np.floor(cp.points[first, 1]), 0, hr - 1))
         j0 = int(np.clip(np.floor(cp.points[first, 0]), 0, wr - 1))
-        a_p = float(areas[lab[iy[i0, j0], ix[i0, j0]]])
-        for i in idx:
-            tip_z[i] = level.tip_depth_setpoint(
-                work_plane_z_mm=z, initial_height_mm=initial_height_mm, area_mm2=a_p, elapsed_s=t[i] - t[first],
-                flow_ml_min=flow_ml_min, depth_mm=depth_mm, floor_margin_mm=floor_margin_mm).tip_z_mm
+        piece_area[int(p)] = float(areas[lab[iy[i0, j0], ix[i0, j0]]])
+    xy, piece, t, tip_z = time_path(xy, cp.piece, piece_area, speed_mm_s=speed, work_plane_z_mm=z,
+                                    initial_height_mm=initial_height_mm, flow_ml_min=flow_ml_min,
+                                    depth_mm=depth_mm, floor_margin_mm=floor_margin_mm)
+    px = to_orig_px(hom.to_image(xy), sxy)
     est = max(t_empty, float(t[-1]))
     if suck_len / v_max > t_empty * 1.05:
         warnings.append(f"the path needs {suck_len / v_max:.1f} s at {v_max:g} mm/s but the pool empties in "
@@ -321,7 +318,7 @@ def _plan_metric(picked, full_mask, sxy, scale, hom: PlaneHomography, geometry: 
     path_mm = np.column_stack([xy, np.full(len(xy), z)])
     return SuctionPlan(
         path_px=_ro(px), path_rcm_mm=_ro(path_mm), path_t_s=_ro(t), tip_z_setpoint_mm=_ro(tip_z),
-        piece=_ro(cp.piece), mask=_ro(full_mask), calibrated=True, method=method, region_area_mm2=area_mm2,
+        piece=_ro(piece), mask=_ro(full_mask), calibrated=True, method=method, region_area_mm2=area_mm2,
         region_area_px=int(full_mask.sum()), reachable_fraction=reach_frac, coverage=cov, path_length_mm=length,
         path_length_px=float(np.linalg.norm(np.diff(px, axis=0), axis=1).sum()) if len(px) > 1 else 0.0,
         tip_speed_mm_s=speed, estimated_time_s=est, time_to_empty_s=t_empty,

@@ -42,16 +42,37 @@ class CoveragePath:
     max_excursion: float  # largest distance outside the region along sucking parts, raster units
 
 
-def pixelise(mask: np.ndarray, cell: tuple[float, float], min_fill: float = 1e-6) -> np.ndarray:
-    """(U, V) occupancy: a cell is occupied when more than ``min_fill`` of it is region."""
-    h, w = mask.shape
+def _cell_means(img: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
+    h, w = img.shape
     ch, cw = cell
     u, v = max(1, int(np.ceil(h / ch - 1e-9))), max(1, int(np.ceil(w / cw - 1e-9)))
     ph, pw = int(round(u * ch)), int(round(v * cw))
     padded = np.zeros((max(ph, h), max(pw, w)), np.float32)
-    padded[:h, :w] = mask
-    frac = cv2.resize(padded[:ph, :pw], (v, u), interpolation=cv2.INTER_AREA)
-    return frac > min_fill
+    padded[:h, :w] = img
+    return cv2.resize(padded[:ph, :pw], (v, u), interpolation=cv2.INTER_AREA)
+
+
+def pixelise(mask: np.ndarray, cell: tuple[float, float], min_fill: float = 1e-6) -> np.ndarray:
+    """(U, V) occupancy (Algorithm 2, line 4): a cell is occupied when more than ``min_fill``
+    of its area is region."""
+    return _cell_means(np.asarray(mask, np.float32), cell) > min_fill
+
+
+def cell_centroids(mask: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
+    """(U, V, 2) centroid (x, y) of the region part of every cell (cell centre where empty)."""
+    m = np.asarray(mask, np.float32)
+    h, w = m.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32) + 0.5
+    frac = _cell_means(m, cell)
+    mx, my = _cell_means(m * xs, cell), _cell_means(m * ys, cell)
+    u, v = frac.shape
+    cx = (np.arange(v) + 0.5) * cell[1]
+    cy = (np.arange(u) + 0.5) * cell[0]
+    safe = np.maximum(frac, 1e-9)
+    out = np.empty((u, v, 2))
+    out[:, :, 0] = np.where(frac > 1e-6, mx / safe, cx[None, :])
+    out[:, :, 1] = np.where(frac > 1e-6, my / safe, cy[:, None])
+    return out
 
 
 def row_runs(grid: np.ndarray) -> list[tuple[int, int, int]]:
@@ -231,8 +252,12 @@ def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
     grid = pixelise(region, (ch, cw))
     checker = _Checker(region, hard, tol)
 
+    # Knots: a full cell's centre; a partly filled cell's region centroid, so border rows run
+    # over the blood they are meant to suck rather than over the tissue beside it.
+    cents = cell_centroids(region, (ch, cw))
+
     def centre(rc):
-        return np.array([(rc[1] + 0.5) * cw, (rc[0] + 0.5) * ch])
+        return cents[rc[0], rc[1]]
 
     order, piece_of = boustrophedon(grid, centre, lambda p, q: checker.segment_ok(p, q))
     knots = np.array([centre(c) for c in order])

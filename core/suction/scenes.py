@@ -108,6 +108,17 @@ def _instrument(rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.nd
     return m.astype(np.float32) / 255.0, col
 
 
+def tissue_background(seed: int, size: tuple[int, int] = (640, 480), *, vignetting: float = 0.35) -> np.ndarray:
+    """Blood-free textured tissue (H, W, 3) uint8, for rendering simulated top views."""
+    w, h = int(size[0]), int(size[1])
+    rng = np.random.default_rng(seed)
+    img = _tissue(rng, (h, w))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    rr = np.hypot((xx - w / 2) / (w / 2), (yy - h / 2) / (h / 2)) / np.sqrt(2)
+    img *= (1 - vignetting * rr ** 2)[:, :, None]
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 def make_scene(seed: int, size: tuple[int, int] = (640, 480), *, n_pools: int | None = None,
                instruments: int | None = None, field_stop: bool | None = None) -> Scene:
     """Generate scene ``seed`` at ``size`` = (width, height) px."""

@@ -55,6 +55,15 @@ def _disk(radius_px: float) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
+def _wide_blur(x: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Large-sigma Gaussian blur done at 1/8 resolution (same result to a few grey levels)."""
+    h, w = x.shape[:2]
+    f = 8
+    small = cv2.resize(x, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), max(0.5, sigma_px / f))
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
 def segment_paper(rgb: np.ndarray, params: SegmentParams = DEFAULT_PARAMS) -> np.ndarray:
     """Algorithm 2, lines 2-3: gray - k*R, Otsu binarise (blood = low), dilate."""
     img = as_rgb_uint8(rgb)
@@ -72,7 +81,7 @@ def blood_score(rgb: np.ndarray, params: SegmentParams = DEFAULT_PARAMS) -> tupl
     img = as_rgb_uint8(rgb)
     hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
     s, v = hsv[:, :, 1], hsv[:, :, 2]
-    v_local = cv2.GaussianBlur(v, (0, 0), 0.05 * min(img.shape[:2])).astype(np.float32)
+    v_local = _wide_blur(v.astype(np.float32), 0.05 * min(img.shape[:2]))
     spec = ((v >= params.highlight_value) & (v >= params.highlight_contrast * v_local)
             & (s <= params.highlight_saturation * 255))
     # Highlights are small; big unsaturated components are instruments and must not be
