@@ -26,10 +26,10 @@ import numpy as np
 from vertip.core.config import RobotGeometry
 from vertip.core.errors import DeviceError, InvalidInputError, VertipError
 from vertip.drivers.dxl_registers import (
-    BROADCAST_ID, COMM_RESULTS, GOAL_POSITION_MAX, MA_PER_CURRENT_UNIT, MODE_CURRENT_BASED_POSITION,
-    MODEL_XM430_W350, RPM_PER_VELOCITY_UNIT, SIZE, STATE_LENGTH, STATE_START, STATUS_ALERT_BIT,
-    STATUS_ERRORS, HandshakeError, Reg, ServoCommunicationError, ServoDeviceError, ServoHardwareError,
-    SetupError, describe_hardware_error, signed, ticks_per_mm)
+    COMM_RESULTS, GOAL_POSITION_MAX, MA_PER_CURRENT_UNIT, MODE_CURRENT_BASED_POSITION, MODEL_XM430_W350,
+    RPM_PER_VELOCITY_UNIT, STATUS_ALERT_BIT, HandshakeError, Reg, ServoCommunicationError, ServoDeviceError,
+    ServoHardwareError, SetupError, describe_hardware_error, signed, ticks_per_mm)
+from vertip.drivers.dxl_transport import DxlTransport
 from vertip.drivers.hwconfig import DynamixelConfig
 from vertip.drivers.interfaces import CableReading
 
@@ -73,14 +73,14 @@ class DynamixelCables:
         self._clock = clock
         self._sdk = sdk
         self._lock = threading.RLock()
-        self._port = self._ph = None
+        self._bus = DxlTransport(config.port, config.baud_bps, retries=config.retries,
+                                 latency_timer_ms=config.sdk_latency_timer_ms)
         self._handshake_ok = False
         self._torque_on = False
-        self._broken: Exception | None = None
         self._zero: np.ndarray | None = None
         self.servo_info: tuple[ServoInfo, ...] = ()
         self.setup_problems: tuple[tuple[int, str], ...] = ()
-        self.stats = {"retries": 0, "timeouts": 0, "corrupt": 0, "tx_failures": 0, "ticks": 0}
+        self._ticks = 0
 
     # ---- life cycle -------------------------------------------------------------------
     def __enter__(self) -> "DynamixelCables":
@@ -97,34 +97,32 @@ class DynamixelCables:
 
     @property
     def is_open(self) -> bool:
-        return self._port is not None
+        return self._bus.is_open
 
     @property
     def torque_on(self) -> bool:
-        return self._torque_on
+        return self._torque_on and self._bus.broken is None
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Bus error counters (retries, timeouts, corrupt, tx_failures) and completed ticks."""
+        return {**self._bus.stats, "ticks": self._ticks}
+
+    @property
+    def transport(self) -> DxlTransport:
+        """Low-level register access (doctor, bench); bypasses the cable-level checks."""
+        return self._bus
 
     def open(self, *, check_setup: bool = True) -> None:
         """Open the port, handshake, torque off, verify setup (raise ``SetupError`` if ``check_setup``)."""
         with self._lock:
-            if self._port is not None:
+            if self._bus.is_open:
                 return
             sdk = self._sdk
             if sdk is None:
                 import dynamixel_sdk as sdk  # lazy: optional hardware dependency
                 self._sdk = sdk
-            sdk.port_handler.LATENCY_TIMER = self.config.sdk_latency_timer_ms
-            port = sdk.PortHandler(self.config.port)
-            try:
-                ok = port.openPort() and port.setBaudRate(self.config.baud_bps)
-            except Exception as exc:  # serial.SerialException, OSError
-                raise ServoCommunicationError(f"cannot open servo port {self.config.port}: {exc}") from None
-            if not ok:
-                raise ServoCommunicationError(f"cannot open servo port {self.config.port} at {self.config.baud_bps} bps")
-            self._port, self._ph, self._broken = port, sdk.PacketHandler(2.0), None
-            self._sync_write = sdk.GroupSyncWrite(port, self._ph, Reg.GOAL_POSITION, 4)
-            self._sync_read = sdk.GroupSyncRead(port, self._ph, STATE_START, STATE_LENGTH)
-            for sid in self._ids:
-                self._sync_read.addParam(sid)
+            self._bus.open(sdk, self._ids)
             atexit.register(self._atexit)
             try:
                 self._handshake()
@@ -162,7 +160,7 @@ class DynamixelCables:
         Idempotent. Every servo is tried; failures are raised together afterwards.
         """
         with self._lock:
-            if self._port is None:
+            if not self._bus.is_open:
                 return
             failures: list[tuple[int, str]] = []
             try:
@@ -180,14 +178,9 @@ class DynamixelCables:
             log.exception("torque-off at exit failed")
 
     def _close_port(self) -> None:
-        port, self._port = self._port, None
         self._torque_on = self._handshake_ok = False
         atexit.unregister(self._atexit)
-        if port is not None:
-            try:
-                port.closePort()
-            except Exception:
-                pass
+        self._bus.close()
 
     # ---- torque -------------------------------------------------------------------------
     def set_torque(self, on: bool) -> None:
@@ -219,14 +212,13 @@ class DynamixelCables:
 
     def _all_torque_off(self, *, confirm: bool, collect: bool = False) -> list[tuple[int, str]]:
         failures: list[tuple[int, str]] = []
-        if self._port is None:
+        if not self._bus.is_open:
             return failures
-        if self._broken is None:
+        if self._bus.broken is None:
             try:  # one broadcast relaxes everyone at once, even a servo that no longer answers
-                self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, Reg.TORQUE_ENABLE, 0)
-            except Exception as exc:
-                self._mark_broken(exc)
-            self._port.is_using = False
+                self._bus.broadcast_write1(Reg.TORQUE_ENABLE, 0)
+            except VertipError:
+                pass  # the port is gone: the per-servo attempts below report it
         if confirm:
             for sid in self._ids:
                 try:
@@ -288,30 +280,21 @@ class DynamixelCables:
         t = np.clip(np.round(t), -GOAL_POSITION_MAX, GOAL_POSITION_MAX).astype(np.int64)
         with self._lock:
             self._require_open()
-            gsw = self._sync_write
-            gsw.clearParam()
-            for sid, v in zip(self._ids, t.tolist()):
-                gsw.addParam(sid, list(int(v & 0xFFFFFFFF).to_bytes(4, "little")))
-            for attempt in range(self.config.retries + 1):
-                result = self._guard(gsw.txPacket, None, Reg.GOAL_POSITION)
-                if result == 0:
-                    return t
-                self.stats["tx_failures"] += 1
-            raise ServoCommunicationError(f"goal sync write failed: {COMM_RESULTS.get(result, result)}",
-                                          register=Reg.GOAL_POSITION, code=result)
+            self._bus.sync_write_goals(self._ids, t.tolist())
+            return t
 
     def read_raw(self, *, raise_on_fault: bool = True) -> RawReading:
         """One GroupSyncRead of 126..146; an alert bit triggers a read of Hardware Error Status."""
         with self._lock:
             self._require_open()
-            data, errors = self._sync_read_all()
+            data, errors = self._bus.sync_read_state(self._ids)
             t = self._clock()
             n = self.n_channels
             pos, vel, cur = np.zeros(n, np.int64), np.zeros(n), np.zeros(n)
             volt, temp = np.zeros(n), np.zeros(n)
             hw = [0] * n
             for i, sid in enumerate(self._ids):
-                d = bytes(data[sid])
+                d = data[sid]
                 cur[i] = signed(int.from_bytes(d[0:2], "little"), 2)
                 vel[i] = signed(int.from_bytes(d[2:6], "little"), 4)
                 pos[i] = signed(int.from_bytes(d[6:10], "little"), 4)
@@ -319,7 +302,7 @@ class DynamixelCables:
                 temp[i] = d[20]
                 if errors[sid] & STATUS_ALERT_BIT:
                     hw[i] = self._read(sid, Reg.HARDWARE_ERROR_STATUS, check_alert=False)
-            self.stats["ticks"] += 1
+            self._ticks += 1
             raw = RawReading(t, pos, vel, cur, volt, temp, tuple(hw))
             if raise_on_fault and any(hw):
                 bad = [(sid, f"hardware error 0x{e:02x} ({describe_hardware_error(e)})")
@@ -349,10 +332,7 @@ class DynamixelCables:
         """Reboot one servo (clears a latched hardware error; torque comes back off)."""
         with self._lock:
             self._require_open()
-            result, err = self._guard(lambda: self._ph.reboot(self._port, servo_id), servo_id, None)
-            if result != 0:
-                raise ServoCommunicationError(f"reboot of servo {servo_id} failed: {COMM_RESULTS.get(result, result)}",
-                                              servo_id=servo_id, code=result)
+            self._bus.reboot(servo_id)
             self._torque_on = False
             time.sleep(0.05)
 
@@ -396,102 +376,18 @@ class DynamixelCables:
                 problems.append((sid, f"hardware error 0x{hw:02x} latched ({describe_hardware_error(hw)}); reboot"))
         return tuple(problems)
 
-    def _sync_read_all(self) -> tuple[dict[int, list[int]], dict[int, int]]:
-        result, failed = 0, None
-        for attempt in range(self.config.retries + 1):
-            if attempt:
-                self.stats["retries"] += 1
-            result = self._guard(self._sync_read.txPacket, None, STATE_START)
-            if result != 0:
-                self.stats["tx_failures"] += 1
-                continue
-            data, errors = {}, {}
-            for sid in self._ids:
-                d, result, err = self._guard(lambda: self._ph.readRx(self._port, sid, STATE_LENGTH), sid, STATE_START)
-                if result != 0 or len(d) != STATE_LENGTH:
-                    failed = sid
-                    self._count(result)
-                    break
-                data[sid], errors[sid] = d, err
-            else:
-                return data, errors
-        raise ServoCommunicationError(
-            f"sync read of servo {failed} failed after {self.config.retries + 1} attempts: "
-            f"{COMM_RESULTS.get(result, result)}", servo_id=failed, register=STATE_START, code=result)
-
-    def _ping(self, sid: int) -> int:
-        result = 0
-        for attempt in range(self.config.retries + 1):
-            model, result, err = self._guard(lambda: self._ph.ping(self._port, sid), sid, Reg.MODEL_NUMBER)
-            if result == 0:
-                return model
-            self._count(result)
-        raise ServoCommunicationError(f"servo {sid}: no ping reply", servo_id=sid, register=Reg.MODEL_NUMBER, code=result)
-
     def _read(self, sid: int, reg: Reg, *, check_alert: bool = True) -> int:
-        size = SIZE[reg]
-        fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
-        value, err = self._transact(lambda: fn(self._port, sid, reg), sid, reg, returns_value=True)
-        self._check_status(sid, reg, err, check_alert)
-        return value
+        return self._bus.read(sid, reg, check_alert=check_alert)
 
     def _write(self, sid: int, reg: Reg, value: int) -> None:
-        size = SIZE[reg]
-        fn = {1: self._ph.write1ByteTxRx, 2: self._ph.write2ByteTxRx, 4: self._ph.write4ByteTxRx}[size]
-        _, err = self._transact(lambda: fn(self._port, sid, reg, int(value) & ((1 << (8 * size)) - 1)), sid, reg)
-        self._check_status(sid, reg, err, check_alert=reg != Reg.TORQUE_ENABLE or value != 0)
+        # a torque-off write must succeed even on a servo with a latched hardware error
+        self._bus.write(sid, reg, value, check_alert=reg != Reg.TORQUE_ENABLE or value != 0)
 
-    def _transact(self, call, sid: int, reg: Reg, returns_value: bool = False):
-        result = 0
-        for attempt in range(self.config.retries + 1):
-            if attempt:
-                self.stats["retries"] += 1
-            out = self._guard(call, sid, reg)
-            value, result, err = out if returns_value else (None, *out)
-            if result == 0:
-                return value, err
-            self._count(result)
-        raise ServoCommunicationError(
-            f"servo {sid} register {reg.name}({int(reg)}): {COMM_RESULTS.get(result, result)} after "
-            f"{self.config.retries + 1} attempts", servo_id=sid, register=reg, code=result)
-
-    def _check_status(self, sid: int, reg: Reg, err: int, check_alert: bool) -> None:
-        if err & 0x7F:
-            raise ServoDeviceError(f"servo {sid} register {reg.name}({int(reg)}): "
-                                   f"{STATUS_ERRORS.get(err & 0x7F, err & 0x7F)}", servo_id=sid, register=reg,
-                                   code=err & 0x7F)
-        if check_alert and err & STATUS_ALERT_BIT:
-            bits = self._read(sid, Reg.HARDWARE_ERROR_STATUS, check_alert=False)
-            self._torque_on = False
-            raise ServoHardwareError(f"servo {sid}: hardware error 0x{bits:02x} ({describe_hardware_error(bits)})",
-                                     servo_id=sid, register=Reg.HARDWARE_ERROR_STATUS, code=bits,
-                                     problems=((sid, describe_hardware_error(bits)),))
-
-    def _guard(self, call, sid, reg):
-        """Run one SDK call; a vanished port becomes a typed error (no retry can help)."""
-        if self._broken is not None:
-            raise ServoCommunicationError(f"servo port {self.config.port} is gone: {self._broken}",
-                                          servo_id=sid, register=reg)
-        try:
-            return call()
-        except Exception as exc:  # serial.SerialException / OSError from a vanished device
-            self._mark_broken(exc)
-            raise ServoCommunicationError(f"servo port {self.config.port} failed: {exc}",
-                                          servo_id=sid, register=reg) from None
-        finally:
-            if self._port is not None:
-                self._port.is_using = False
-
-    def _mark_broken(self, exc: Exception) -> None:
-        self._broken = exc
-        self._torque_on = False
-
-    def _count(self, result: int) -> None:
-        key = {-3001: "timeouts", -3002: "corrupt"}.get(result, "tx_failures")
-        self.stats[key] += 1
+    def _ping(self, sid: int) -> int:
+        return self._bus.ping(sid)
 
     def _require_open(self) -> None:
-        if self._port is None:
+        if not self._bus.is_open:
             raise DeviceError("servo bus is not open")
 
     def _require_handshake(self) -> None:

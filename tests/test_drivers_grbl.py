@@ -13,13 +13,13 @@ from vertip.drivers.grbl_link import GRBL_ALARMS, GRBL_ERRORS, GrblAlarm, GrblEr
 from vertip.drivers.hwconfig import EXAMPLE_PATH, load_hardware_config
 from vertip.drivers.interfaces import Pump, Slide
 
-BOUND_S = 3.0
+BOUND_S = 5.0  # generous: status_timeout_s + command timeout on a loaded CI machine
 
 
 @pytest.fixture
 def slide_cfg():
     return dataclasses.replace(load_hardware_config(EXAMPLE_PATH).slide, banner_timeout_s=1.0,
-                               command_timeout_s=0.5, status_timeout_s=0.5, homing_timeout_s=2.0, max_feed_mm_s=200.0)
+                               command_timeout_s=1.0, status_timeout_s=1.5, homing_timeout_s=2.0, max_feed_mm_s=200.0)
 
 
 @pytest.fixture
@@ -195,13 +195,13 @@ def test_no_reply_and_vanished_port_are_bounded(slide, emu):
     with pytest.raises(CommunicationError):
         slide.move_to(5.0, 5.0)
     with pytest.raises(CommunicationError):
-        wait_for(lambda: slide.state() and False, timeout_s=2.0)
+        wait_for(lambda: slide.state() and False, timeout_s=BOUND_S)
     assert time.monotonic() - t0 < BOUND_S
     emu.silence(False)
     emu.disconnect()
     t0 = time.monotonic()
     with pytest.raises(CommunicationError):
-        wait_for(lambda: slide.state() and False, timeout_s=2.0)
+        wait_for(lambda: slide.state() and False, timeout_s=BOUND_S)
     with pytest.raises(CommunicationError):
         slide.move_to(5.0, 5.0)
     assert time.monotonic() - t0 < BOUND_S

@@ -7,7 +7,6 @@ Depth (z16, 1 mm units) and colour (rgb8) share intrinsics and identity extrinsi
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> dict:
                 bus.write_displacements(q_at(k))
                 bus.read()
                 sync.append(time.perf_counter() - t0)
-            ph, port, ids = bus._ph, bus._port, bus.config.servo_ids  # same SDK objects, per-servo calls
+            ph, port, ids = bus.transport.ph, bus.transport.port, bus.config.servo_ids  # same SDK objects
             single, baseline_retries = [], 0
 
             def retried(call):  # same bounded-retry policy as the driver
