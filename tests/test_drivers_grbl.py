@@ -117,6 +117,17 @@ def test_feed_hold_and_resume(slide, emu):
     wait_for(lambda: slide.state().status == "moving")
 
 
+def test_close_while_moving_feed_holds(slide_cfg, emu):
+    s = GrblSlide(dataclasses.replace(slide_cfg, port=emu.port))
+    s.open()
+    _homed(s)
+    s.move_to(70.0, 20.0)
+    wait_for(lambda: s.state().status == "moving")
+    s.close()
+    wait_for(lambda: emu.state.startswith("Hold"))
+    s.close()  # idempotent
+
+
 def test_soft_limit_alarm_is_typed_and_reset_keeps_home(slide, emu):
     _homed(slide)
     with pytest.raises(GrblAlarm) as info:
@@ -135,10 +146,12 @@ def test_hard_limit_alarm_loses_home_and_blocks_pump(slide, emu):
     pump = slide.pump()
     pump.open()
     _homed(slide)
+    pump.set(True)
     slide.move_to(40.0, 20.0)
     emu.trigger_alarm(1)
     st = wait_for(lambda: (s := slide.state()).status == "alarm" and s, timeout_s=BOUND_S)
     assert not st.homed and "Hard limit" in st.alarm
+    assert not emu.coolant and wait_for(lambda: not pump.is_on())  # the alarm dropped the pump
     t0 = time.monotonic()
     with pytest.raises(GrblAlarm):
         pump.set(True)

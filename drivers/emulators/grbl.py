@@ -75,6 +75,8 @@ class GrblEmulator(PtyDevice):
         self._homing_until = None
         self.state = "Alarm"
         self._critical = code in CRITICAL_ALARMS
+        if self._critical:  # GRBL's mc_reset() stops spindle and coolant
+            self.coolant, self._ov_due = False, True
         self._out(f"ALARM:{code}")
         if self._critical:
             self._out("[MSG:Reset to continue]")
