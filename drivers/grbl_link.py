@@ -154,10 +154,15 @@ class GrblLink:
         """0x18, then wait for the banner (pending commands fail; GRBL drops coolant)."""
         self._banner.clear()
         self._write(b"\x18")
+        deadline = time.monotonic() + self.config.banner_timeout_s
         if not self._banner.wait(self.config.banner_timeout_s):
             self._check_broken()
             raise GrblCommunicationError(f"no GRBL banner within {self.config.banner_timeout_s} s on {self.config.port}")
-        time.sleep(0.02)  # let the lines following the banner arrive
+        # Opening the port also resets the Uno: a second banner (boot + our 0x18) may follow.
+        while time.monotonic() < deadline:
+            self._banner.clear()
+            if not self._banner.wait(0.1):
+                break
 
     def command(self, line: str, *, timeout_s: float | None = None) -> list[str]:
         """Send one line, wait for ``ok``; returns the lines received before it."""

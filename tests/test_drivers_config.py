@@ -107,3 +107,12 @@ def test_bad_files(tmp_path):
     p.write_text('[slide]\nport = "a"\nport = "b"\n')
     with pytest.raises(ConfigError, match="invalid TOML"):
         load_hardware_config(p)
+
+
+def test_config_travel_override_is_never_looser_than_geometry(data):
+    from vertip.drivers.dynamixel import DynamixelCables
+    data["dynamixel"]["travel_mm"] = 8.0
+    assert DynamixelCables(parse_hardware_config(data).dynamixel, DEFAULT_GEOMETRY).travel_mm == 8.0
+    data["dynamixel"]["travel_mm"] = 50.0
+    assert DynamixelCables(parse_hardware_config(data).dynamixel, DEFAULT_GEOMETRY).travel_mm == \
+        DEFAULT_GEOMETRY.cable_travel_mm
