@@ -27,13 +27,16 @@ from vertip.core.config import RobotGeometry
 from vertip.core.errors import DeviceError, InvalidInputError, VertipError
 from vertip.drivers.dxl_registers import (
     COMM_RESULTS, GOAL_POSITION_MAX, MA_PER_CURRENT_UNIT, MODE_CURRENT_BASED_POSITION, MODEL_XM430_W350,
-    RPM_PER_VELOCITY_UNIT, STATUS_ALERT_BIT, HandshakeError, Reg, ServoCommunicationError, ServoDeviceError,
+    RPM_PER_VELOCITY_UNIT, STATUS_ALERT_BIT, HandshakeError, HardwareErrorBit, Reg, ServoCommunicationError, ServoDeviceError,
     ServoHardwareError, SetupError, describe_hardware_error, signed, ticks_per_mm)
 from vertip.drivers.dxl_transport import DxlTransport
 from vertip.drivers.hwconfig import DynamixelConfig
 from vertip.drivers.interfaces import CableReading
 
 log = logging.getLogger(__name__)
+
+# Torque must drop on these hardware errors (Shutdown register 63; factory default 0x34).
+SHUTDOWN_REQUIRED = int(HardwareErrorBit.OVERLOAD | HardwareErrorBit.OVERHEATING)
 
 
 @dataclass(frozen=True)
@@ -149,6 +152,9 @@ class DynamixelCables:
                 drive = self._read(sid, Reg.DRIVE_MODE)
                 if drive & 0x01:
                     self._write(sid, Reg.DRIVE_MODE, drive & ~0x01)
+                shutdown = self._read(sid, Reg.SHUTDOWN)
+                if shutdown & SHUTDOWN_REQUIRED != SHUTDOWN_REQUIRED:
+                    self._write(sid, Reg.SHUTDOWN, shutdown | SHUTDOWN_REQUIRED)
             self.setup_problems = self._check_setup()
             if self.setup_problems:
                 raise SetupError(self._problem_text("setup still wrong after configure()", self.setup_problems),
@@ -371,6 +377,9 @@ class DynamixelCables:
                 problems.append((sid, f"return delay {2 * delay} us, expected {self.config.return_delay_us}"))
             if self._read(sid, Reg.DRIVE_MODE, check_alert=False) & 0x01:
                 problems.append((sid, "drive mode reverse bit set (direction belongs in the config)"))
+            shutdown = self._read(sid, Reg.SHUTDOWN, check_alert=False)
+            if shutdown & SHUTDOWN_REQUIRED != SHUTDOWN_REQUIRED:
+                problems.append((sid, f"shutdown mask 0x{shutdown:02x} lacks overload/overheating (0x{SHUTDOWN_REQUIRED:02x})"))
             hw = self._read(sid, Reg.HARDWARE_ERROR_STATUS, check_alert=False)
             if hw:
                 problems.append((sid, f"hardware error 0x{hw:02x} latched ({describe_hardware_error(hw)}); reboot"))

@@ -102,6 +102,10 @@ def test_setup_is_verified_not_rewritten_then_configure_writes_eeprom(dxl_cfg):
         with pytest.raises(SetupError) as info:
             bus.open()
         assert {sid for sid, _ in info.value.problems} == set(dxl_cfg.servo_ids)
+        e.servo(3).table[Reg.SHUTDOWN] = 0x00  # would keep driving through an overload
+        with pytest.raises(SetupError) as info:
+            bus.open()
+        assert any(sid == 3 and "shutdown" in text for sid, text in info.value.problems)
         assert not [ev for ev in e.events if ev[2] is not None and ev[2] < 64], "open() must not write EEPROM"
         bus.open(check_setup=False)
         with pytest.raises(SetupError):
@@ -111,7 +115,7 @@ def test_setup_is_verified_not_rewritten_then_configure_writes_eeprom(dxl_cfg):
         for sid in dxl_cfg.servo_ids:
             s = e.servo(sid)
             assert s.table[Reg.OPERATING_MODE] == 5 and s.table[Reg.RETURN_DELAY_TIME] == 0
-            assert s.get(Reg.CURRENT_LIMIT, 2) == 372
+            assert s.get(Reg.CURRENT_LIMIT, 2) == 372 and s.table[Reg.SHUTDOWN] & 0x24 == 0x24
             writes = [ev for ev in e.events if ev[1] == sid]
             first_eeprom = next(i for i, ev in enumerate(writes) if ev[2] is not None and ev[2] < 64)
             assert any(ev[2] == Reg.TORQUE_ENABLE and ev[3] == b"\x00" for ev in writes[:first_eeprom])
