@@ -149,14 +149,13 @@ class GrblSlide:
         except GrblCommunicationError:
             moving = True
         self._homing = False
-        t0 = self.link.now()
         self.link.soft_reset()
         if moving or (was_alarm is not None and was_alarm not in POSITION_KEPT_ALARMS):
             self._homed = False
-        if self.link.wait_status(after_s=t0).state == "Alarm":
-            t1 = self.link.now()
+        # reports that arrive after the banner / after the 'ok' describe the new state
+        if self.link.wait_status(after_s=self.link.now()).state == "Alarm":
             self.link.command("$X")
-            self.link.wait_status(after_s=t1)
+            self.link.wait_status(after_s=self.link.now())
         self.link.alarm = None
 
     def state(self) -> SlideState:
