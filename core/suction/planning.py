@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.interpolate import CubicSpline, PchipInterpolator
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from vertip.core.errors import InvalidInputError
 
@@ -111,6 +113,35 @@ def _bfs(grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> lis
     return path[::-1]
 
 
+def _grid_route(allowed: np.ndarray, start: tuple[int, int], goal: tuple[int, int]):
+    """Shortest 8-connected pixel route over ``allowed`` (Dijkstra), or None."""
+    h, w = allowed.shape
+    if not (0 <= start[0] < h and 0 <= start[1] < w and 0 <= goal[0] < h and 0 <= goal[1] < w):
+        return None
+    ok = allowed.copy()
+    ok[start] = ok[goal] = True
+    idx = np.arange(h * w).reshape(h, w)
+    rows, cols, wts = [], [], []
+    for di, dj, c in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, 1.4142), (1, -1, 1.4142)):
+        rs, rd = slice(0, h - di), slice(di, h)
+        cs, cd = (slice(0, w - dj), slice(dj, w)) if dj >= 0 else (slice(-dj, w), slice(0, w + dj))
+        m = ok[rs, cs] & ok[rd, cd]
+        rows.append(idx[rs, cs][m])
+        cols.append(idx[rd, cd][m])
+        wts.append(np.full(int(m.sum()), c))
+    g = csr_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(h * w, h * w))
+    s, t = idx[start], idx[goal]
+    dist, pred = dijkstra(g, directed=False, indices=s, return_predecessors=True)
+    if not np.isfinite(dist[t]):
+        return None
+    path, cur = [], t
+    while cur != s and cur >= 0:
+        path.append(divmod(int(cur), w))
+        cur = pred[cur]
+    path.append(divmod(int(s), w))
+    return path[::-1]
+
+
 class _Checker:
     """Distance-outside-region lookups for segments in raster coordinates."""
 
@@ -132,6 +163,25 @@ class _Checker:
             d[~self.hard[ii, jj]] = np.inf
         out[inside] = d
         return out
+
+    def safe_polyline(self, a: np.ndarray, b: np.ndarray, margin: float = 12.0) -> list[np.ndarray]:
+        """Points after a from a to b: the straight line if it stays allowed, else the shortest
+        8-connected route through allowed raster pixels (a crop around a and b, then all)."""
+        if self.segment_ok(a, b):
+            return [b]
+        for m in (margin, max(self.h, self.w)):
+            lo = np.floor(np.minimum(a, b) - m).astype(int)
+            hi = np.ceil(np.maximum(a, b) + m).astype(int)
+            j0, i0 = max(0, lo[0]), max(0, lo[1])
+            j1, i1 = min(self.w, hi[0] + 1), min(self.h, hi[1] + 1)
+            allowed = self.dist[i0:i1, j0:j1] <= self.tol
+            if self.hard is not None:
+                allowed &= self.hard[i0:i1, j0:j1]
+            route = _grid_route(allowed, (int(a[1]) - i0, int(a[0]) - j0), (int(b[1]) - i0, int(b[0]) - j0))
+            if route is not None:
+                pts = [np.array([j + j0 + 0.5, i + i0 + 0.5]) for i, j in route[1:-1]]
+                return pts + [b]
+        return [b]
 
     def segment_ok(self, a: np.ndarray, b: np.ndarray) -> bool:
         n = max(2, int(np.ceil(np.linalg.norm(b - a) * 2)) + 1)
@@ -229,7 +279,10 @@ def _smooth(knots: np.ndarray, checker: _Checker, step: float) -> tuple[np.ndarr
             pts = pc(ts)
             n_p += 1
             if checker.excursion(pts).max() > checker.tol:
-                pts = knots[i] + (ts - t[i])[:, None] / seg[i] * (knots[i + 1] - knots[i])
+                # Straight line, bisected through the region where even that leaves it.
+                corners = [knots[i]] + checker.safe_polyline(knots[i], knots[i + 1])
+                pts = np.vstack([np.linspace(p0, p1, max(2, int(np.ceil(np.linalg.norm(p1 - p0) / step)) + 1))[1:]
+                                 for p0, p1 in zip(corners[:-1], corners[1:])])
                 n_l += 1
                 n_p -= 1
         out.append(pts)

@@ -2,7 +2,7 @@
 
 "paper" (Algorithm 2, lines 2-3): C_r = rgb2gray(C) - k*R with the red channel "damped" by
 k < 1 (we read "damped red" as the red channel scaled by k = 0.5); blood is dark in C_r
-(gray falls faster than k*R on saturated red), so C_br = C_r < Otsu threshold, then a dilation.
+(gray falls faster than k*R on saturated red), so C_br = C_r <= Otsu threshold, then a dilation.
 No highlight handling, no hole filling, no minimum area, no dark-pixel rejection.
 
 "robust": works on the chromaticity r = R/(R+G+B) and HSV saturation, which are insensitive to
@@ -71,7 +71,7 @@ def segment_paper(rgb: np.ndarray, params: SegmentParams = DEFAULT_PARAMS) -> np
     c_r = gray - params.red_damping * img[:, :, 0].astype(np.float32)
     c8 = np.clip(c_r - c_r.min(), 0, 255).astype(np.uint8)
     t, _ = cv2.threshold(c8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-    mask = (c8 < t).astype(np.uint8)
+    mask = (c8 <= t).astype(np.uint8)  # Otsu: > t is the bright class
     mask = cv2.dilate(mask, _disk(params.paper_dilate_frac * min(img.shape[:2])))
     return mask.astype(bool)
 
@@ -91,10 +91,10 @@ def blood_score(rgb: np.ndarray, params: SegmentParams = DEFAULT_PARAMS) -> tupl
     small[0] = False
     spec = small[lab]
     dark = v < params.dark_value
-    if spec.any() or dark.any():
+    if spec.any():
         # The soft rim of a highlight (white blended into red) is neither: inpaint it too.
+        # Dark pixels are not inpainted (the field stop is large); they are just not blood.
         bad8 = cv2.dilate(spec.astype(np.uint8), _disk(params.highlight_grow_frac * min(img.shape[:2])))
-        bad8 = cv2.dilate(bad8 | dark.astype(np.uint8), _disk(2))
         img = cv2.inpaint(img, bad8, 3, cv2.INPAINT_TELEA)
     img = cv2.GaussianBlur(img, (0, 0), max(0.8, min(img.shape[:2]) * 0.002))
     f = img.astype(np.float32)

@@ -1,0 +1,127 @@
+"""Suction planning benchmark: segmentation IoU (paper vs robust), coverage, path length, planning time, simulated suction.
+
+Scenes come from vertip.core.suction.scenes (ground-truth masks). A top-view camera
+(D435-like intrinsics, 120 mm above the work plane) gives the homography. The simulated run
+uses the pool model on the ground-truth mask and an ideal tip following the robust plan.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenes", type=int, default=50, help="number of 640x480 scenes (>= 50 for the report)")
+    parser.add_argument("--big", type=int, default=5, help="number of 3840x2160 planning-time samples")
+    parser.add_argument("--sim", type=int, default=8, help="number of simulated suction runs")
+    parser.add_argument("--seed", type=int, default=0, help="first scene seed")
+
+
+def _stats(v) -> dict:
+    a = np.asarray(v, float)
+    return {"mean": float(a.mean()), "min": float(a.min()), "p10": float(np.percentile(a, 10)),
+            "p50": float(np.median(a)), "max": float(a.max())} if len(a) else {}
+
+
+def _gt_coverage(plan, gt: np.ndarray, hom, rho_max: float, radius_mm: float) -> float:
+    """Fraction of reachable ground-truth blood pixels within the footprint radius of the sucking path."""
+    h, w = gt.shape
+    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    xy = hom.to_plane(np.column_stack([uu.ravel(), vv.ravel()])).reshape(h, w, 2)
+    reach = gt & (np.hypot(xy[..., 0], xy[..., 1]) <= rho_max)
+    if not reach.any():
+        return float("nan")
+    canvas = np.full((h, w), 255, np.uint8)
+    pts = np.round(plan.path_px * 16).astype(np.int32)
+    for a, b, p in zip(pts[:-1], pts[1:], plan.piece[1:]):
+        if p >= 0:
+            cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), 0, 1, cv2.LINE_8, shift=4)
+    dist_px = cv2.distanceTransform(canvas, cv2.DIST_L2, 5)
+    mmpp = hom.mm_per_px(np.column_stack([uu.ravel(), vv.ravel()])).reshape(h, w)
+    return float(np.mean(dist_px[reach] * mmpp[reach] <= radius_mm + 0.5 * mmpp[reach]))
+
+
+def run(args: argparse.Namespace) -> dict:
+    from vertip.core.config import DEFAULT_GEOMETRY
+    from vertip.core.ik import plane_reach_mm
+    from vertip.core.suction import homography_from_pose, iou, plan_suction, segment_blood, top_view_pose
+    from vertip.core.suction.pool import pool_from_image_mask
+    from vertip.core.suction.scenes import make_scene
+    from vertip.core.suction.sim import simulate_suction
+    from vertip.core.types import D435_640x480, Intrinsics
+
+    t_start = time.perf_counter()
+    geom = DEFAULT_GEOMETRY
+    z = geom.work_plane_z_mm
+    rho_max = plane_reach_mm(geom, z).rho_max_mm
+    r, t = top_view_pose(120.0, z)
+    hom = homography_from_pose(D435_640x480, r, t, z)
+    iou_paper, iou_robust, cov, cov_gt, length, t_plan, reach_frac, excursion, fallback = [], [], [], [], [], [], [], [], []
+    scenes, plans = [], []
+    for k in range(args.scenes):
+        sc = make_scene(args.seed + k)
+        iou_paper.append(iou(segment_blood(sc.image_rgb, method="paper"), sc.mask_gt))
+        iou_robust.append(iou(segment_blood(sc.image_rgb, method="robust"), sc.mask_gt))
+        t0 = time.perf_counter()
+        plan = plan_suction(sc.image_rgb, homography=hom, geometry=geom)
+        t_plan.append(time.perf_counter() - t0)
+        cov.append(plan.coverage)
+        cov_gt.append(_gt_coverage(plan, sc.mask_gt, hom, rho_max, plan.footprint_mm / 2))
+        length.append(plan.path_length_mm)
+        reach_frac.append(plan.reachable_fraction)
+        excursion.append(plan.max_excursion_mm)
+        fallback.append(plan.smoothing["linear"] / max(1, plan.smoothing["spans"]))
+        if k < args.sim:
+            scenes.append(sc)
+            plans.append(plan)
+    big_k = Intrinsics(width=3840, height=2160, fx=3690.0, fy=3690.0, cx=1920.0, cy=1080.0)
+    hom_big = homography_from_pose(big_k, r, t, z)
+    t_big = []
+    for k in range(args.big):
+        base = make_scene(args.seed + 1000 + k, (960, 540))
+        img = cv2.resize(base.image_rgb, (3840, 2160), interpolation=cv2.INTER_LINEAR)
+        t0 = time.perf_counter()
+        plan_suction(img, homography=hom_big, geometry=geom)
+        t_big.append(time.perf_counter() - t0)
+    removed, band, immersed, durations, t_sim = [], [], [], [], []
+    for sc, plan in zip(scenes, plans):
+        pool = pool_from_image_mask(sc.mask_gt, hom, initial_height_mm=3.0)
+        t0 = time.perf_counter()
+        res = simulate_suction(plan, pool, dt_s=0.05)
+        t_sim.append(time.perf_counter() - t0)
+        removed.append(res.fraction_removed)
+        band.append(res.fraction_in_band)
+        immersed.append(res.fraction_immersed)
+        durations.append(res.duration_s)
+    ir, ip = np.mean(iou_robust), np.mean(iou_paper)
+    out = {
+        "scenes": args.scenes,
+        "segmentation_iou": {"paper": _stats(iou_paper), "robust": _stats(iou_robust)},
+        "coverage_of_reachable_segmented_region": _stats(cov),
+        "coverage_of_reachable_ground_truth": _stats(cov_gt),
+        "reachable_fraction": _stats(reach_frac),
+        "path_length_mm": _stats(length),
+        "max_excursion_outside_region_mm": _stats(excursion),
+        "linear_fallback_span_fraction": _stats(fallback),
+        "plan_time_s": {"640x480_p50": float(np.median(t_plan)), "640x480_max": float(np.max(t_plan)),
+                        "3840x2160_p50": float(np.median(t_big)) if t_big else None,
+                        "3840x2160_max": float(np.max(t_big)) if t_big else None},
+        "simulated_suction": {
+            "runs": len(removed), "fraction_removed": _stats(removed),
+            "fraction_in_band_while_achievable": _stats(band),
+            "fraction_of_run_immersed": _stats(immersed), "duration_s": _stats(durations),
+            "note": "band 0.25-2.0 mm under the local surface, counted while the pump runs and the liquid is "
+                    "deep enough for it (>= floor margin 0.5 mm + 0.25 mm); 3 mm initial depth, 80 mL/min",
+        },
+        "targets": {
+            "robust_iou>=0.90": bool(ir >= 0.90), "robust_better_than_paper": bool(ir > ip),
+            "coverage>=0.98": bool(np.min(cov) >= 0.98),
+            "in_band>=0.95": bool(len(band) == 0 or np.nanmin(band) >= 0.95),
+            "removed>=0.95": bool(len(removed) == 0 or np.min(removed) >= 0.95),
+        },
+        "bench_time_s": time.perf_counter() - t_start,
+    }
+    return out
