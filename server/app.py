@@ -114,6 +114,8 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
             if context.scene is not None:
                 context.scene.close()
             context.executor.shutdown(wait=False, cancel_futures=True)
+            if context.planner is not None and context.planner is not context.executor:
+                context.planner.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="Vertip console", version=software_version(), lifespan=lifespan,
                   description="Control console of the verticalised-tip soft suction robot. "

@@ -38,6 +38,7 @@ class ServerConfig:
     telemetry_queue: int = 8
     geometry: RobotGeometry = field(default_factory=lambda: DEFAULT_GEOMETRY)
     camera_fps: float = 20.0
+    planner_process: bool = True  # suction planning in a child process (off: a thread, e.g. in tests)
 
     def __post_init__(self) -> None:
         if not (1.0 <= float(self.rate_hz) <= 500.0) or not math.isfinite(self.rate_hz):

@@ -23,6 +23,7 @@ class AppContext:
     executor: Any = None  # planning executor
     viser_url: str | None = None
     pool: Any = None  # simulator blood pool (sim only)
+    planner: Any = None  # process pool for suction planning (created on first plan)
 
 
 def ctx(request: Request) -> AppContext:

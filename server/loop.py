@@ -286,8 +286,8 @@ class ControlLoop:
         for p in pending:
             try:
                 self._apply(p, now)
-                if p.request == R.ABORT:
-                    self.abort_latency_ms.append((now - p.t_submit) * 1e3)
+                if p.request == R.ABORT:  # submit -> applied, measured when it takes effect
+                    self.abort_latency_ms.append((self.clock() - p.t_submit) * 1e3)
                 if not p.future.done():
                     p.future.set_result(self._status_core(now))
             except Exception as exc:

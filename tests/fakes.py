@@ -253,7 +253,7 @@ async def running_app(tmp_path, **overrides):
 
     rig, pipe, world = make_fake()
     kw = dict(rate_hz=100.0, viser=False, recordings_dir=tmp_path / "rec", token=TOKEN, approach_speed_mm_s=200.0,
-              camera_stale_s=0.3)
+              camera_stale_s=0.3, planner_process=False)
     kw.update(overrides)
     app = create_app(ServerConfig(**kw), rig=rig, pipeline=pipe)
     async with app.router.lifespan_context(app):

@@ -6,14 +6,14 @@ algorithms live in vertip.core.suction (suction engineer); this router only adap
 from __future__ import annotations
 
 import asyncio
-import io
 import itertools
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, Depends, File, Query, UploadFile
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 
 from vertip.core.errors import DeviceError, InvalidInputError
@@ -57,6 +57,22 @@ def store(c: AppContext) -> Store:
     return c.suction
 
 
+async def run_planner(c: AppContext, fn, *args):
+    """Heavy planning in a separate process (its Python never competes with the control loop
+    for the GIL); falls back to the thread executor if a process cannot be started."""
+    if c.planner is None and not c.config.planner_process:
+        c.planner = c.executor
+    if c.planner is None:
+        import concurrent.futures
+        import multiprocessing
+
+        try:
+            c.planner = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        except Exception:
+            c.planner = c.executor
+    return await asyncio.get_running_loop().run_in_executor(c.planner, fn, *args)
+
+
 async def _in_executor(c: AppContext, fn, *args):
     return await asyncio.get_running_loop().run_in_executor(c.executor, fn, *args)
 
@@ -71,15 +87,45 @@ def _decode(data: bytes, max_bytes: int) -> np.ndarray:
         raise
 
 
-@router.post("/image", status_code=201)
-async def upload(file: UploadFile = File(...), c: AppContext = Depends(ctx), _=Depends(require_control)):
+def _multipart_file(body: bytes, content_type: str) -> bytes:
+    """The first file part of a multipart/form-data body, found with bytes.find (C speed: a
+    pure-Python multipart parser would hold the GIL for seconds on a 4K PNG and stall the loop)."""
+    m = re.search(r'boundary="?([^";]+)"?', content_type)
+    if not m:
+        raise InvalidInputError("multipart body without a boundary")
+    b = b"--" + m.group(1).encode()
+    start = body.find(b)
+    while start >= 0:
+        head_end = body.find(b"\r\n\r\n", start)
+        if head_end < 0:
+            break
+        head = body[start:head_end].lower()
+        nxt = body.find(b"\r\n" + b, head_end + 4)
+        if nxt < 0:
+            break
+        if b"filename=" in head or b'name="file"' in head:
+            return body[head_end + 4:nxt]
+        start = nxt + 2
+    raise InvalidInputError("multipart body has no 'file' part: send the image as form field 'file'")
+
+
+@router.post("/image", status_code=201, openapi_extra={"requestBody": {"content": {
+    "multipart/form-data": {"schema": {"type": "object", "properties": {"file": {"type": "string", "format": "binary"}}}},
+    "image/png": {"schema": {"type": "string", "format": "binary"}},
+    "image/jpeg": {"schema": {"type": "string", "format": "binary"}}}}})
+async def upload(request: Request, c: AppContext = Depends(ctx), _=Depends(require_control)):
+    """Upload an endoscope image: multipart field ``file``, or the raw PNG/JPEG bytes as the body."""
     cap = c.config.max_image_bytes
-    buf = io.BytesIO()
-    while chunk := await file.read(1 << 20):
-        buf.write(chunk)
-        if buf.tell() > cap:
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+        if len(buf) > cap + 65536:
             raise PayloadTooLarge(f"image is over the {cap}-byte limit; send a smaller PNG/JPEG")
-    rgb = await _in_executor(c, _decode, buf.getvalue(), cap)
+    ctype = request.headers.get("content-type", "")
+    data = _multipart_file(bytes(buf), ctype) if ctype.startswith("multipart/") else bytes(buf)
+    if len(data) > cap:
+        raise PayloadTooLarge(f"image is {len(data)} bytes, over the {cap}-byte limit; send a smaller PNG/JPEG")
+    rgb = await _in_executor(c, _decode, data, cap)
     iid = store(c).add_image(rgb, "upload")
     return {"image_id": iid, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]), "calibrated": False}
 
@@ -134,12 +180,12 @@ async def calibration(body: CalibrationRequest, c: AppContext = Depends(ctx), _=
     from vertip.core.suction import fit_homography
     result = await _in_executor(c, fit_homography, px, mm)
     s = store(c)
-    targets = [s.image(body.image_id)] if body.image_id else list(s.images.values())
-    for im in targets:
-        im["calibration"] = result
+    ids = [body.image_id] if body.image_id else list(s.images)
+    for iid in ids:
+        s.image(iid)["calibration"] = result
     return {"reprojection_error_px": float(result.rms_px), "reprojection_max_px": float(result.max_px),
             "transfer_error_mm": float(result.rms_mm), "homography": np.asarray(result.H).tolist(),
-            "applied_to": [k for k, v in s.images.items() if v in targets]}
+            "applied_to": ids}
 
 
 @router.post("/plan")
@@ -147,7 +193,7 @@ async def plan(body: PlanRequest, c: AppContext = Depends(ctx)):
     from vertip.server.suction_adapter import make_plan
     s = store(c)
     im = s.image(body.image_id)
-    plan_d = await _in_executor(c, make_plan, c.config.geometry, im, body)
+    plan_d = await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, body)
     pid = f"s{next(_ids)}"
     plan_d["plan_id"], plan_d["image_id"] = pid, body.image_id
     s.plans[pid] = plan_d

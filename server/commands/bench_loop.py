@@ -35,18 +35,24 @@ def _pct(a, q):
     return round(float(np.percentile(a, q)), 3) if a.size else None
 
 
-def _png_4k() -> bytes:
+def _png_4k() -> tuple[bytes, list[float]]:
+    """A generated 4K endoscope scene and a seed pixel inside its first blood pool."""
     import cv2
 
     try:
         from vertip.core.suction.scenes import make_scene
 
-        rgb = make_scene(7, size=(3840, 2160)).image_rgb
+        sc = make_scene(7, size=(3840, 2160))
+        rgb, m = sc.image_rgb, sc.pool_masks[0]
     except Exception:  # scene generator missing or changed: a synthetic red blob on tissue
         rgb = np.full((2160, 3840, 3), (200, 140, 120), np.uint8)
         cv2.circle(rgb, (1900, 1100), 500, (120, 10, 10), -1)
+        m = np.zeros(rgb.shape[:2], bool)
+        m[1090:1110, 1890:1910] = True
+    d = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)
+    v, u = np.unravel_index(int(np.argmax(d)), d.shape)
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    return png.tobytes()
+    return png.tobytes(), [float(u), float(v)]
 
 
 def _start_server(rate_hz: float, rec_dir: str, viser: bool):
@@ -64,7 +70,7 @@ def _start_server(rate_hz: float, rec_dir: str, viser: bool):
     return proc, m.group(1)
 
 
-async def _bench_rate(rate_hz: float, args, png: bytes | None) -> dict:
+async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float] | None) -> dict:
     import httpx
     from websockets.asyncio.client import connect
 
@@ -150,14 +156,17 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None) -> dict:
                 await asyncio.sleep(1.0)
                 t0 = time.perf_counter()
                 r = await c.post("/api/suction/image", files={"file": ("scene4k.png", png, "image/png")})
+                suction["bytes"] = len(png)
                 suction["upload_status"] = r.status_code
                 suction["upload_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
                 if r.status_code == 201:
                     iid = r.json()["image_id"]
                     t0 = time.perf_counter()
-                    r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [1900, 1100]})
+                    r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": seed})
                     suction["plan_status"] = r.status_code
                     suction["plan_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+                if r.status_code != 200:
+                    suction["plan_detail"] = r.json().get("detail")
 
             st0 = (await c.get("/api/status")).json()["loop"]
             clients = [asyncio.create_task(ws_client(i)) for i in range(args.clients)]
@@ -210,6 +219,10 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None) -> dict:
 
 def run(args) -> dict:
     rates = [float(r) for r in str(args.rates).split(",") if r.strip()]
-    png = None if args.no_suction else _png_4k()
-    results = [asyncio.run(_bench_rate(r, args, png)) for r in rates]
-    return {"bench": "loop", "duration_s_per_rate": args.duration, "cpus": os.cpu_count(), "results": results}
+    load0 = os.getloadavg()[0]
+    png, seed = (None, None) if args.no_suction else _png_4k()
+    results = [asyncio.run(_bench_rate(r, args, png, seed)) for r in rates]
+    return {"bench": "loop", "duration_s_per_rate": args.duration, "cpus": os.cpu_count(),
+            "load_average_1min_before": load0, "load_average_1min_after": os.getloadavg()[0],
+            "note": "numbers are only meaningful on an otherwise idle machine (load average well below cpus)",
+            "results": results}

@@ -47,7 +47,8 @@ async def serve(config: ServerConfig, *, ready=None) -> None:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((config.host, config.port))
     port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ws="websockets-sansio", lifespan="on"))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ws="websockets-sansio", lifespan="on",
+                                        timeout_keep_alive=30))
     task = asyncio.create_task(server.serve(sockets=[sock]))
     while not server.started and not task.done():
         await asyncio.sleep(0.05)
@@ -66,6 +67,9 @@ async def serve(config: ServerConfig, *, ready=None) -> None:
 
 def main(args: argparse.Namespace) -> int:
     config = config_from_args(args)
+    # The control tick shares the GIL with request handlers and viser: hand it over sooner
+    # than the default 5 ms so a waiting tick is not delayed by a busy handler.
+    sys.setswitchinterval(0.001)
     try:
         asyncio.run(serve(config))
     except KeyboardInterrupt:

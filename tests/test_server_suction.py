@@ -1,0 +1,103 @@
+"""Suction endpoints: upload limits and bad files, calibration, plan, level-following start (simulator)."""
+import asyncio
+
+import cv2
+import httpx
+import numpy as np
+
+from fakes import TOKEN, ready, running_app, wait_run, wait_state
+from vertip.core.suction.scenes import make_scene
+
+
+def _png(rgb):
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return buf.tobytes()
+
+
+def test_upload_limits_and_bad_files_store_nothing(tmp_path):
+    async def main():
+        async with running_app(tmp_path, max_image_bytes=200_000) as c:
+            store = lambda: len(getattr(c.app.state.ctx.suction, "images", {}) or {})
+            r = await c.post("/api/suction/image", files={"file": ("x.png", b"not an image at all", "image/png")})
+            assert r.status_code == 415, r.text
+            r = await c.post("/api/suction/image", files={"file": ("x.png", b"", "image/png")})
+            assert r.status_code in (415, 422)
+            big = np.random.default_rng(0).integers(0, 255, (600, 600, 3), dtype=np.uint8)
+            r = await c.post("/api/suction/image", files={"file": ("big.png", _png(big), "image/png")})
+            assert r.status_code == 413
+            assert store() == 0
+            sc = make_scene(1, size=(320, 240))
+            r = await c.post("/api/suction/image", files={"file": ("s.png", _png(sc.image_rgb), "image/png")})
+            assert r.status_code == 201 and r.json()["width"] == 320 and r.json()["calibrated"] is False
+            iid = r.json()["image_id"]
+            r = await c.post("/api/suction/image", content=_png(sc.image_rgb), headers={"content-type": "image/png"})
+            assert r.status_code == 201  # raw body works too
+            # uncalibrated: pixel preview only, start refused
+            m = sc.pool_masks[0]
+            v, u = np.argwhere(m)[len(np.argwhere(m)) // 2]
+            r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [float(u), float(v)]})
+            assert r.status_code == 200, r.text
+            plan = r.json()
+            assert plan["path_rcm_mm"] is None and any("calibrat" in w for w in plan["warnings"])
+            await ready(c)
+            r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"]})
+            assert r.status_code == 422 and "calibration" in r.json()["detail"]
+            assert (await c.get("/api/status")).json()["state"] == "READY"
+            r = await c.post("/api/suction/calibration", json={"image_id": iid, "pixels": [[0, 0], [1, 1], [2, 2], [3, 3]],
+                                                              "rcm_mm": [[0, 0], [1, 1], [2, 2], [3, 3]]})
+            assert r.status_code == 422  # collinear
+            px = [[0, 0], [320, 0], [320, 240], [0, 240]]
+            mm = [[-40, -30], [40, -30], [40, 30], [-40, 30]]
+            r = await c.post("/api/suction/calibration", json={"image_id": iid, "pixels": px, "rcm_mm": mm})
+            assert r.status_code == 200 and r.json()["reprojection_error_px"] < 1e-6
+            r = await c.post("/api/suction/calibration", json={"pixels": px[:3], "rcm_mm": mm[:3]})
+            assert r.status_code == 422
+            r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [float(u), float(v)]})
+            assert r.status_code == 200 and r.json()["path_rcm_mm"] is not None
+            assert r.json()["area_mm2"] > 0
+            r = await c.post("/api/suction/plan", json={"image_id": "i999", "seed_px": [1, 1]})
+            assert r.status_code == 404
+            r = await c.post("/api/suction/plan", json={"image_id": iid, "polygon_px": [[0, 0], [10, 10], [10, 0], [0, 10]]})
+            assert r.status_code == 422  # self-intersecting polygon
+            r = await c.get(f"/api/suction/image/{iid}?overlay=1")
+            assert r.status_code == 200 and r.content[:4] == b"\x89PNG"
+    asyncio.run(main())
+
+
+def test_simulated_capture_plan_and_suction_run(tmp_path):
+    """The real simulator: the endoscope comes calibrated; the pump runs only while sucking."""
+    async def main():
+        from vertip.server.app import create_app
+        from vertip.server.config import ServerConfig
+
+        app = create_app(ServerConfig(rate_hz=20, viser=False, recordings_dir=tmp_path, token=TOKEN,
+                                      planner_process=False))
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t",
+                                         headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as c:
+                await c.post("/api/enable")
+                await c.post("/api/home")
+                r = await c.post("/api/suction/capture")
+                assert r.status_code == 201 and r.json()["calibrated"] is True
+                iid = r.json()["image_id"]
+                pool = app.state.ctx.pool
+                (u, v), = pool.hom.to_image(np.array([[22.0, 12.0]]))
+                r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [float(u), float(v)]})
+                assert r.status_code == 200, r.text
+                plan = r.json()
+                assert plan["reachable_fraction"] > 0.99 and plan["path_rcm_mm"]
+                await wait_state(c, "READY", timeout_s=20)
+                r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"], "speed_mm_s": 30})
+                assert r.status_code == 201, r.text
+                rid = r.json()["run_id"]
+                pump_seen = False
+                for _ in range(300):
+                    info = (await c.get(f"/api/runs/{rid}")).json()
+                    pump_seen |= bool((await c.get("/api/status")).json()["pump_on"])
+                    if info["state"] != "running":
+                        break
+                    await asyncio.sleep(0.05)
+                assert info["state"] == "done" and pump_seen
+                assert info["suction"]["fraction_removed"] > 0.5
+                assert (await c.get("/api/status")).json()["pump_on"] is False
+    asyncio.run(main())
