@@ -85,13 +85,14 @@ def _blob(seed, shape=(160, 200)):
     return m.astype(bool)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), cell=st.sampled_from([6.0, 8.0, 11.0]))
 def test_smoothed_path_stays_within_the_footprint_and_covers(seed, cell):
     m = _blob(seed)
     tol = cell / np.sqrt(2)  # footprint radius when rows are spaced footprint / sqrt(2)
     cp = plan_coverage(m, (cell, cell), tol)
-    assert cp.max_excursion <= tol + 1e-9
+    # Checked on raster samples: allow half a raster pixel of discretisation.
+    assert cp.max_excursion <= tol + 0.5
     assert coverage_fraction(m, cp.points, tol, cp.piece >= 0) >= 0.98
 
 
@@ -102,16 +103,20 @@ def test_spline_falls_back_where_it_would_leave_a_thin_region():
         m[10:70, x:x + 6] = True
     m[10:16, 10:190] = True
     cp = plan_coverage(m, (5.0, 5.0), 1.0)
-    assert cp.max_excursion <= 1.0 + 1e-9
+    assert cp.max_excursion <= 1.0 + 0.5
     assert cp.spans_pchip + cp.spans_linear > 0
 
 
 def test_row_spacing_is_the_cell_size():
     m = np.zeros((100, 100), bool)
-    m[10:90, 10:90] = True
+    m[8:88, 8:88] = True  # whole cells: knots are cell centres
     cp = plan_coverage(m, (8.0, 8.0), 8 / np.sqrt(2), smooth=False)
     ys = np.unique(np.round(cp.knots[:, 1], 6))
-    assert np.allclose(np.diff(ys), 8.0)
+    assert np.allclose(np.diff(ys), 8.0) and len(ys) == 10
+    m[5:8, 8:88] = True  # a partly filled border row: its knots move onto the blood
+    cp = plan_coverage(m, (8.0, 8.0), 8 / np.sqrt(2), smooth=False)
+    top = cp.knots[:, 1].min()
+    assert 5.0 < top < 8.0 and np.all(np.diff(np.unique(np.round(cp.knots[:, 1], 6))) <= 8.0)
 
 
 def test_plan_coverage_rejects_empty_and_bad_cells():

@@ -114,7 +114,7 @@ def _bfs(grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> lis
 
 
 def _grid_route(allowed: np.ndarray, start: tuple[int, int], goal: tuple[int, int]):
-    """Shortest 8-connected pixel route over ``allowed`` (Dijkstra), or None."""
+    """Shortest 4-connected pixel route over ``allowed`` (Dijkstra), or None."""
     h, w = allowed.shape
     if not (0 <= start[0] < h and 0 <= start[1] < w and 0 <= goal[0] < h and 0 <= goal[1] < w):
         return None
@@ -122,7 +122,8 @@ def _grid_route(allowed: np.ndarray, start: tuple[int, int], goal: tuple[int, in
     ok[start] = ok[goal] = True
     idx = np.arange(h * w).reshape(h, w)
     rows, cols, wts = [], [], []
-    for di, dj, c in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, 1.4142), (1, -1, 1.4142)):
+    # 4-connected: an 8-connected diagonal step crosses a pixel corner that may not be allowed.
+    for di, dj, c in ((0, 1, 1.0), (1, 0, 1.0)):
         rs, rd = slice(0, h - di), slice(di, h)
         cs, cd = (slice(0, w - dj), slice(dj, w)) if dj >= 0 else (slice(-dj, w), slice(0, w + dj))
         m = ok[rs, cs] & ok[rd, cd]
@@ -166,7 +167,7 @@ class _Checker:
 
     def safe_polyline(self, a: np.ndarray, b: np.ndarray, margin: float = 12.0) -> list[np.ndarray]:
         """Points after a from a to b: the straight line if it stays allowed, else the shortest
-        8-connected route through allowed raster pixels (a crop around a and b, then all)."""
+        4-connected route through allowed raster pixels (a crop around a and b, then all)."""
         if self.segment_ok(a, b):
             return [b]
         for m in (margin, max(self.h, self.w)):
@@ -184,7 +185,7 @@ class _Checker:
         return [b]
 
     def segment_ok(self, a: np.ndarray, b: np.ndarray) -> bool:
-        n = max(2, int(np.ceil(np.linalg.norm(b - a) * 2)) + 1)
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) * 4)) + 1)
         t = np.linspace(0, 1, n)[:, None]
         return bool(self.excursion(a + t * (b - a)).max() <= self.tol)
 
