@@ -10,9 +10,11 @@ law="paper": e_psi from the measured segment tips through (5) per segment (the s
   u_cmd = u_ff + du,  du += K e_u;   h_cmd = h_ff + dh,  dh += K_z (z_ref - z_tip).
 law="improved" (default): task-space resolved rate with integral action on y = (tip xyz, tip
   tangent xy), the tangent taken from the measured configuration (length-independent through (5)),
-  J = dy/d(u, h) of the model at the current command (5x5, damped inverse), plus a feed-forward
-  lead of ``lead_s`` that cancels the body's viscoelastic lag. It corrects what the paper's law
-  cannot: segment-length mismatch (config right, tip wrong) and the tip tilt from coupling.
+  J = dy/d(u, h) of the model at the current command (5x5, damped inverse). The tangent fuses the
+  configuration's (precise, biased) with the blue markers' (unbiased, noisy). Feed-forward: the
+  reference one tick ahead, an online RLS model of the static plant map (radius, coupling, sag:
+  linear in u) inverted, and the nominal viscoelastic lag inverted (deadbeat on the model state).
+  It corrects what the paper's law cannot: segment-length mismatch, base offset, lag.
 
 Discrete time: the paper runs (31) at the camera's 20 Hz with K_P = 0.1 "per tick" (integration
 step included). The continuous gain is k = -ln(1 - K_P) * 20 Hz (2.1 1/s); at any tick dt the gain
@@ -48,13 +50,18 @@ class ControllerConfig:
     kz: float = 0.1  # paper law slide loop, per tick
     k_task: float = 0.35  # improved law, per tick
     reference_rate_hz: float = 20.0
-    lead_s: float | None = None  # feed-forward lag compensation; None: 0 (paper), 0.11 (improved)
+    lead_s: float | None = None  # feed-forward lead along ref_vel; None: 0 (paper), one tick (improved)
+    lag_inversion: bool | None = None  # invert the nominal body lag (deadbeat on the model); None: improved only
     model_lag_s: float = 0.11  # nominal body lag for the estimator's model aiding
     max_age_hold_s: float = 0.3
     max_age_pause_s: float = 1.0
     max_correction_rad: float = 0.4  # anti-windup bound per segment on |du|
     max_slide_correction_mm: float = 15.0
     damping: float = 1e-3
+    tangent_bias_tau_s: float = 1.0  # improved law: low-pass of (marker tangent - config tangent)
+    adapt: bool = True  # improved law: online model correction (RLS of u_true ~ M u_cmd_lagged + b)
+    adapt_forgetting: float = 0.998
+    adapt_prior: float = 50.0  # prior confidence in M = I, b = 0 (larger = slower start)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -77,7 +84,11 @@ class ControllerConfig:
     def lead(self) -> float:
         if self.lead_s is not None:
             return float(self.lead_s)
-        return 0.11 if self.law == "improved" else 0.0
+        return 1.0 / self.reference_rate_hz if self.law == "improved" else 0.0
+
+    @property
+    def inverts_lag(self) -> bool:
+        return (self.law == "improved") if self.lag_inversion is None else bool(self.lag_inversion)
 
     def gain_per_dt(self, k_tick: np.ndarray | float, dt_s: float) -> np.ndarray:
         """K_dt = 1 - (1 - K_tick)^(rate * dt): the same decay per second at any tick rate."""
@@ -161,6 +172,36 @@ def tangent_xy_from_config(geometry: RobotGeometry, psi: np.ndarray) -> np.ndarr
     return forward(geometry, psi).tip_rotation[..., :2, 2]
 
 
+class OnlineModel:
+    """Recursive least squares of the plant's static configuration map u_true ~ M u_cmd + b.
+
+    Radius mismatch, inter-segment coupling and gravity sag are (nearly) linear in u, so the
+    feed-forward can invert them: u_ff = M^-1 (u_d - b). One shared 5x5 covariance, exponential
+    forgetting, a strong prior at M = I and bounded estimates keep it tame.
+    """
+
+    def __init__(self, forgetting: float, prior: float):
+        self.lam = float(forgetting)
+        self.theta = np.vstack([np.eye(4), np.zeros((1, 4))])  # (5, 4): u_true' = x' theta, x = (u, 1)
+        self.p = np.eye(5) / prior
+        self.n = 0
+
+    def update(self, u_cmd: np.ndarray, u_meas: np.ndarray) -> None:
+        x = np.append(u_cmd, 1.0)
+        px = self.p @ x
+        k = px / (self.lam + x @ px)
+        self.theta = self.theta + np.outer(k, u_meas - x @ self.theta)
+        self.p = (self.p - np.outer(k, px)) / self.lam
+        self.n += 1
+
+    def invert(self, u_d: np.ndarray) -> np.ndarray:
+        m, b = self.theta[:4].T, self.theta[4]
+        if self.n < 20 or not np.all(np.isfinite(m)) or np.linalg.cond(m) > 10:
+            return u_d
+        u = np.linalg.solve(m, u_d - b)
+        return u if np.all(np.isfinite(u)) else u_d
+
+
 class TipController:
     """One instance per run. ``update`` is called once per control tick."""
 
@@ -184,10 +225,15 @@ class TipController:
         self._du = np.zeros(4)
         self._dh = 0.0
         self._u_lag = psi_to_u(psi)
+        self._x_ff: np.ndarray | None = None
         self._last_cmd = clamp_command(self.geometry, psi, h)
         self._last_h = h
         self._prev_psi_d: np.ndarray | None = None
         self._t_last: float | None = None
+        if not hasattr(self, "_t_bias"):
+            self._t_bias = np.zeros(2)
+        if not hasattr(self, "_model"):  # the learnt plant map survives resets (it is about the body)
+            self._model = OnlineModel(self.config.adapt_forgetting, self.config.adapt_prior)
 
     @property
     def last_command(self) -> Command:
@@ -242,6 +288,11 @@ class TipController:
             u_ff, h_ff = psi_to_u(psi_a), h_a
         else:
             u_ff, h_ff = u_d, h_d
+        adapt = c.mode == "closed" and c.law == "improved" and c.adapt
+        if adapt:
+            u_ff = self._model.invert(u_ff)
+        if self._x_ff is None:
+            self._x_ff = u_ff.copy()
         if self._seed is not None:  # first tick after reset: continue from the actual state
             if c.mode == "closed":
                 self._du = self._seed[0] - u_ff
@@ -258,12 +309,16 @@ class TipController:
             err_mm = ref - tips[-1]
             psi_c = measured_config(g, tips, self._last_h)
             e_u = u_d - psi_to_u(psi_c)
+            if adapt:
+                self._model.update(self._u_lag, psi_to_u(psi_c))
             du_old = self._du.copy()
             if c.law == "paper":
                 self._du = self._du + c.gain_per_dt(kp, dt_s) * e_u
                 self._dh = self._dh + float(c.gain_per_dt(c.kz, dt_s)) * float(err_mm[2])
             else:
-                y = np.concatenate([tips[-1], tangent_xy_from_config(g, psi_c)])
+                t_cfg = tangent_xy_from_config(g, psi_c)
+                self._fuse_tangent(state, t_cfg, dt_s)
+                y = np.concatenate([tips[-1], t_cfg + self._t_bias])
                 e_y = np.concatenate([ref, [0.0, 0.0]]) - y
                 u_now = u_ff + self._du
                 jac = self._task_jacobian(u_now, h_ff + self._dh)
@@ -276,7 +331,16 @@ class TipController:
         if degraded == "pause" and c.mode == "closed":
             cmd = self._last_cmd
         else:
-            cmd = self._compose(u_ff + self._du, h_ff + self._dh)
+            u_lead = u_ff
+            if c.inverts_lag and c.model_lag_s > 0 and dt_s > 0:
+                # feed-forward only (the feedback loop must see the real lag, or it loses its margin):
+                # choose it so the nominal lag x' = (u - x)/tau of the feed-forward reaches u_ff in one tick
+                a = 1.0 - math.exp(-dt_s / c.model_lag_s)
+                u_lead = self._x_ff + (u_ff - self._x_ff) / a
+                self._x_ff = self._x_ff + a * (u_lead - self._x_ff)
+            else:
+                self._x_ff = u_ff
+            cmd = self._compose(u_lead + self._du, h_ff + self._dh)
         # lag model for the estimator's occlusion bridging
         if c.model_lag_s > 0:
             a = 1.0 - math.exp(-dt_s / c.model_lag_s)
@@ -292,6 +356,16 @@ class TipController:
         return ControlOutput(command=cmd, degraded=degraded, psi_desired=psi_d, h_desired_mm=float(h_d),
                              error_mm=err_mm, error_psi=e_u, lyapunov_v=v, lyapunov_vdot_pred=vdot,
                              age_s=float(age), law=c.law if c.mode == "closed" else "open")
+
+    def _fuse_tangent(self, state: TipState, t_cfg: np.ndarray, dt_s: float) -> None:
+        """The configuration's tangent is precise but biased (base offset, body not PCC); the blue
+        markers' is unbiased but noisy: complementary filter, bias low-passed over tangent_bias_tau_s."""
+        d = state.tip_direction
+        ages = [state.marker_age_s.get(m, math.inf) for m in ("tip_marker_1", "tip_marker_2")]
+        if d is None or max(ages) > self.config.max_age_hold_s or not np.all(np.isfinite(d)):
+            return
+        a = 1.0 - math.exp(-dt_s / self.config.tangent_bias_tau_s)
+        self._t_bias = self._t_bias + a * (np.asarray(d, float)[:2] - t_cfg - self._t_bias)
 
     def _age(self, state: TipState | None) -> float:
         if state is None or not state.valid or not np.all(np.isfinite(state.seg_tips_mm)):

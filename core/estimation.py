@@ -183,13 +183,18 @@ class TipEstimator:
         seg_names = ("seg1_tip", "seg2_tip")[:n]
         tips = np.array([est.get(m, np.full(3, np.nan)) for m in seg_names])
         vels = np.array([vel.get(m, np.zeros(3)) for m in seg_names])
+        direction = None
         if "tip_marker_1" in est and "tip_marker_2" in est:
             self._last_theta = tip_angle_from_markers_deg(est["tip_marker_1"], est["tip_marker_2"])
+            d = est["tip_marker_2"] - est["tip_marker_1"]
+            nd = float(np.linalg.norm(d))
+            if nd > 1e-6 and np.all(np.isfinite(d)):
+                direction = d / nd
         valid = all(self._tracks[m].p is not None for m in self.markers) and bool(np.all(np.isfinite(tips)))
         if not valid:
             tips = np.nan_to_num(tips, nan=0.0)
         return TipState(t_s=now_s, seg_tips_mm=tips, seg_tip_vel_mm_s=vels, tip_angle_deg=self._last_theta,
-                        marker_age_s=ages, valid=valid)
+                        marker_age_s=ages, valid=valid, tip_direction=direction)
 
     def markers_mm(self) -> dict[str, np.ndarray]:
         """Last filtered position of every marker (at its own filter time)."""

@@ -62,7 +62,8 @@ class MarkerTracker:
 
     def __init__(self, camera_to_rcm: np.ndarray, *, intrinsics: Intrinsics | None = None,
                  specs: dict[str, MarkerSpec] | None = None, roi_margin_px: int = 36, min_area_px: int = 6,
-                 min_depth_px: int = 5, depth_range_mm: tuple[float, float] = (100.0, 1500.0)):
+                 min_depth_px: int = 5, depth_range_mm: tuple[float, float] = (100.0, 1500.0),
+                 min_fill: float = 0.6):
         self.camera_to_rcm = _check_h(camera_to_rcm)
         self.intrinsics = intrinsics
         self.specs = dict(specs or DEFAULT_MARKER_SPECS)
@@ -70,6 +71,8 @@ class MarkerTracker:
         self.min_area_px = int(min_area_px)
         self.min_depth_px = int(min_depth_px)
         self.depth_range_mm = depth_range_mm
+        self.min_fill = float(min_fill)  # blob area / expected disc area; below: partly hidden, dropped
+        self.partial_rejects = 0
         self._groups: dict[str, list[str]] = {}
         for name, spec in self.specs.items():
             self._groups.setdefault(spec.group, []).append(name)
@@ -165,8 +168,14 @@ class MarkerTracker:
                 continue
             uv = cents[i] + (x0, y0)
             pc = self._centre(droi, labels, i, stats[i], uv, x0, y0, spec, k)
-            if pc is not None:
-                out.append((uv, pc, k.fx * spec.radius_mm / pc[2]))
+            if pc is None:
+                continue
+            r_px = k.fx * spec.radius_mm / pc[2]
+            # a partly hidden bead has a shifted centroid: better no measurement than a biased one
+            if stats[i, cv2.CC_STAT_AREA] < self.min_fill * math.pi * r_px * r_px:
+                self.partial_rejects += 1
+                continue
+            out.append((uv, pc, r_px))
         return out
 
     def _assign_pair(self, names, cand, points):

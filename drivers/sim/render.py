@@ -185,7 +185,9 @@ class SceneRenderer:
         hit = disc > 0
         t = (dc - np.sqrt(np.maximum(disc, 0.0))) / dd  # depth z (ray has d_z = 1)
         zbuf = depth[y0:y1, x0:x1]
-        hit &= (zbuf <= 0) | (t < zbuf) | ~np.isfinite(zbuf)
+        # a bead sits around the tube: the tube within one bead radius of it cannot hide it
+        # (flat-depth tube strokes would), body parts further in front still do
+        hit &= (zbuf <= 0) | (t < zbuf + radius_mm) | ~np.isfinite(zbuf)
         if not hit.any():
             return
         cos_view = np.sqrt(np.maximum(disc, 0.0) / dd) / radius_mm  # -normal . view ray
