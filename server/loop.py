@@ -288,8 +288,10 @@ class ControlLoop:
                 self._apply(p, now)
                 if p.request == R.ABORT:  # submit -> applied, measured when it takes effect
                     self.abort_latency_ms.append((self.clock() - p.t_submit) * 1e3)
+                snap = self._status_core(now)
+                self.snapshot = snap  # a GET right after this POST returns must already see it
                 if not p.future.done():
-                    p.future.set_result(self._status_core(now))
+                    p.future.set_result(snap)
             except Exception as exc:
                 if not p.future.done():
                     p.future.set_exception(exc)
