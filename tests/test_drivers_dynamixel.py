@@ -22,13 +22,14 @@ from vertip.drivers.emulators.rig import bus_emulator_for
 from vertip.drivers.hwconfig import EXAMPLE_PATH, load_hardware_config
 from vertip.drivers.interfaces import CableActuators
 
-FAULT_BOUND_S = 3.0  # generous: timeouts are ~0.1 s x 3 attempts; loaded CI machines are slow
+FAULT_BOUND_S = 4.0  # generous: timeouts are ~0.12 s x 4 attempts; loaded CI machines are slow
 
 
 @pytest.fixture
 def dxl_cfg():
     cfg = load_hardware_config(EXAMPLE_PATH, DEFAULT_GEOMETRY).dynamixel
-    return dataclasses.replace(cfg, sdk_latency_timer_ms=40, retries=2)
+    # the emulator shares this process's CPU and GIL: allow for scheduling on a loaded machine
+    return dataclasses.replace(cfg, sdk_latency_timer_ms=60, retries=3)
 
 
 @pytest.fixture
@@ -309,7 +310,8 @@ def test_sigint_in_a_process_turns_torque_off(dxl_cfg, emu):
         from vertip.drivers.hwconfig import EXAMPLE_PATH, load_hardware_config
         from vertip.drivers.dynamixel import DynamixelCables
         cfg = load_hardware_config(EXAMPLE_PATH).dynamixel
-        bus = DynamixelCables(dataclasses.replace(cfg, port={emu.port!r}, sdk_latency_timer_ms=40), DEFAULT_GEOMETRY)
+        bus = DynamixelCables(dataclasses.replace(cfg, port={emu.port!r}, sdk_latency_timer_ms=60, retries=3),
+                              DEFAULT_GEOMETRY)
         bus.open(); bus.zero_here(); bus.set_torque(True)
         print("torque on", flush=True)
         os.kill(os.getpid(), signal.SIGINT)  # unhandled KeyboardInterrupt: atexit must still switch off

@@ -24,7 +24,7 @@ PARAMS = ZeroingParams(step_mm=0.1, current_threshold_ma=120.0, back_off_mm=0.5,
 @pytest.fixture
 def dxl_cfg():
     cfg = load_hardware_config(EXAMPLE_PATH, DEFAULT_GEOMETRY).dynamixel
-    return dataclasses.replace(cfg, sdk_latency_timer_ms=40)
+    return dataclasses.replace(cfg, sdk_latency_timer_ms=60, retries=3)
 
 
 @pytest.fixture

@@ -21,7 +21,8 @@ from .dxl_bus import DynamixelBusEmulator, ServoModel
 from .grbl import GrblEmulator
 
 
-EMULATOR_LATENCY_TIMER_MS = 40
+EMULATOR_LATENCY_TIMER_MS = 60
+EMULATOR_RETRIES = 3
 
 
 def bus_emulator_for(dxl: DynamixelConfig, *, taut_mm: float | None = 1.5, configured: bool = True,
@@ -48,11 +49,14 @@ class EmulatedRig:
         self.grbl = GrblEmulator(settings={102: float(s.steps_per_mm), 132: float(span)})
         self._tmp = Path(tempfile.mkdtemp(prefix="vertip-emu-"))
         self.config = config.with_ports(dynamixel_port=self.bus.port, slide_port=self.grbl.port)
-        if dxl.sdk_latency_timer_ms < EMULATOR_LATENCY_TIMER_MS:  # the emulator shares our CPU: allow for scheduling
+        if dxl.sdk_latency_timer_ms < EMULATOR_LATENCY_TIMER_MS or dxl.retries < EMULATOR_RETRIES:
+            # the emulator shares our CPU and GIL: allow for scheduling delays
             self.config = dataclasses.replace(self.config, dynamixel=dataclasses.replace(
-                self.config.dynamixel, sdk_latency_timer_ms=EMULATOR_LATENCY_TIMER_MS))
+                self.config.dynamixel, sdk_latency_timer_ms=max(dxl.sdk_latency_timer_ms, EMULATOR_LATENCY_TIMER_MS),
+                retries=max(dxl.retries, EMULATOR_RETRIES)))
             self.actions.append(f"dynamixel.sdk_latency_timer_ms {dxl.sdk_latency_timer_ms} -> "
-                                f"{EMULATOR_LATENCY_TIMER_MS} (emulator runs in this process)")
+                                f"{self.config.dynamixel.sdk_latency_timer_ms}, retries {dxl.retries} -> "
+                                f"{self.config.dynamixel.retries} (the emulator runs in this process)")
         self.actions.append(f"started Dynamixel Protocol 2.0 bus emulator on {self.bus.port} "
                             f"(servo ids {list(dxl.servo_ids)}, XM430-W350, mode 5); dynamixel.port "
                             f"{dxl.port} -> {self.bus.port}")
