@@ -39,6 +39,7 @@ class _Pending:
     payload: Any
     future: concurrent.futures.Future
     t_submit: float
+    tick_submit: int = 0
 
 
 class ControlLoop:
@@ -79,6 +80,7 @@ class ControlLoop:
         self.overruns = 0
         self.missed_ticks = 0
         self.abort_latency_ms = collections.deque(maxlen=2000)
+        self.abort_ticks = collections.deque(maxlen=2000)
         self.snapshot: dict[str, Any] = {"state": self.state.value, "tick": 0}
         self.publishers: list[Callable[[str, dict[str, Any]], None]] = []  # called on the event loop
         self.tick_listeners: list[Callable[[dict[str, Any]], None]] = []  # called on the device thread
@@ -89,7 +91,7 @@ class ControlLoop:
     # ---------------------------------------------------------------- API side
     def submit(self, request: Request, payload: Any = None) -> concurrent.futures.Future:
         fut: concurrent.futures.Future = concurrent.futures.Future()
-        self._requests.put(_Pending(Request(request), payload, fut, self.clock()))
+        self._requests.put(_Pending(Request(request), payload, fut, self.clock(), self.tick_n))
         return fut
 
     async def request(self, request: Request, payload: Any = None, timeout_s: float = 5.0) -> dict[str, Any]:
@@ -288,6 +290,7 @@ class ControlLoop:
                 self._apply(p, now)
                 if p.request == R.ABORT:  # submit -> applied, measured when it takes effect
                     self.abort_latency_ms.append((self.clock() - p.t_submit) * 1e3)
+                    self.abort_ticks.append(self.tick_n - p.tick_submit)  # 1 = the next tick
                 snap = self._status_core(now)
                 self.snapshot = snap  # a GET right after this POST returns must already see it
                 if not p.future.done():
@@ -668,6 +671,7 @@ class ControlLoop:
         err = np.abs(p - 1e3 * self.cfg.period_s)
         return {"rate_hz": self.cfg.rate_hz, "period_ms_p50": pct(p, 50), "period_ms_p99": pct(p, 99),
                 "period_err_ms_p99": pct(err, 99), "abort_ms_p50": pct(a, 50), "abort_ms_p99": pct(a, 99),
+                "abort_ticks_max": max(self.abort_ticks) if self.abort_ticks else None,
                 "ticks": self.tick_n,
                 "period_ms_max": float(p.max()) if p.size else None, "compute_ms_p50": pct(c, 50),
                 "compute_ms_p99": pct(c, 99), "overruns": self.overruns, "missed_ticks": self.missed_ticks}

@@ -43,11 +43,19 @@ def _bus(dxl_cfg, emu) -> DynamixelCables:
     return DynamixelCables(dataclasses.replace(dxl_cfg, port=emu.port), DEFAULT_GEOMETRY)
 
 
-def _settle(bus, q, n=60):
-    sent = None
-    for _ in range(n):
+def _settle(bus, q, timeout_s=5.0):
+    """Tick until the servos stop moving (10 still ticks in a row), bounded by ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    still, last = 0, None
+    while still < 10:
         sent = bus.write_displacements(q)
         r = bus.read()
+        if last is not None and np.all(np.abs(r.position_mm - last) < 1e-3):
+            still += 1
+        else:
+            still = 0
+        last = r.position_mm
+        assert time.monotonic() < deadline, "servos never settled"
         time.sleep(0.002)
     return sent, r
 
@@ -172,13 +180,13 @@ def test_tension_limit_and_jam_saturate_at_goal_current(dxl_cfg, emu):
         bus.set_torque(True)
         q = np.zeros(6)
         q[0] = -10.0  # pull far past the slack point (1.5 mm): the spring loads the motor
-        sent, r = _settle(bus, q, n=120)
+        sent, r = _settle(bus, q)
         assert sent[0] == pytest.approx(-10.0, abs=0.02)
         assert r.current_ma[0] == pytest.approx(400.0, abs=2 * 2.69)  # Goal Current caps the tension
         assert -10.0 + 1.0 < r.position_mm[0] < -1.5  # stalled against the cable, short of the goal
         emu.jam(4)
         q[3] = 3.0
-        sent, r = _settle(bus, q, n=30)
+        sent, r = _settle(bus, q)
         assert abs(r.current_ma[3]) == pytest.approx(400.0, abs=2 * 2.69)
         assert abs(r.position_mm[3]) < 0.1
 

@@ -78,8 +78,7 @@ def test_abort_during_run_stops_next_tick_pump_off_pose_held(tmp_path):
             await asyncio.sleep(0.1)
             assert np.allclose(c.world.q, q)  # pose held
             assert c.world.pump is False
-            lat = c.app.state.ctx.loop.abort_latency_ms
-            assert lat and max(lat) <= 1e3 / 100.0 * 1.5 + 5  # within about one tick at 100 Hz
+            assert list(c.app.state.ctx.loop.abort_ticks) in ([0], [1])  # applied by the next tick at the latest
             rec = read_recording(tmp_path / "rec" / info["recording_id"])
             assert rec.complete and rec.end["status"] == "aborted"
     run(main())

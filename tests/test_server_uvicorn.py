@@ -71,8 +71,9 @@ def test_websocket_telemetry_auth_and_abort(tmp_path):
                             await ws.send(json.dumps({"type": "abort"}))
                             break
                     assert seen_running
-                    states = [json.loads(await ws.recv())["state"] for _ in range(3)]
-                    assert "READY" in states[:2]  # abort applied on the next tick
+                    states = [json.loads(await ws.recv())["state"] for _ in range(12)]
+                    assert "READY" in states  # (the socket may be a few ticks behind under load)
+                    assert list(app.state.ctx.loop.abort_ticks) in ([0], [1])  # applied by the next tick at the latest
                     await ws.send(json.dumps({"type": "bogus"}))
                     got = [json.loads(await ws.recv()) for _ in range(4)]
                     assert any(m["type"] == "error" for m in got)

@@ -4,6 +4,7 @@ brings the robot to the state it needs. Screenshots: test-artifacts/web/.
 """
 from __future__ import annotations
 
+import json
 import time
 
 import cv2
@@ -50,22 +51,24 @@ def wait_state(page, states, timeout_ms=20000):
     page.wait_for_function(f"{states!r}.includes({STATE})", timeout=timeout_ms)
 
 
-def ensure_ready(page, timeout_ms=60000):
-    """Bring the robot to READY through the page's own buttons."""
-    s = state(page)
-    if s in ("RUNNING", "PAUSED", "HOMING"):
-        page.click("#btn-abort")
-        wait_state(page, ["READY", "ENABLED"], 5000)
-    if state(page) == "FAULT":
-        page.click("#btn-reset")
-        wait_state(page, ["ENABLED", "DISABLED"], 5000)
-    if state(page) == "DISABLED":
-        page.click("#btn-enable")
-        wait_state(page, ["ENABLED", "READY"], 5000)
-    if state(page) == "ENABLED":
-        page.click("#btn-home")
-        wait_state(page, "READY", timeout_ms)
-    assert state(page) == "READY"
+def ensure_ready(page, timeout_s=90.0):
+    """Bring the robot to READY through the page's own buttons (retrying: a loaded CI
+    machine can starve the simulated camera into FAULT, which Reset clears)."""
+    deadline = time.monotonic() + timeout_s
+    action = {"RUNNING": "#btn-abort", "PAUSED": "#btn-abort", "HOMING": None, "FAULT": "#btn-reset",
+              "DISABLED": "#btn-enable", "ENABLED": "#btn-home"}
+    while time.monotonic() < deadline:
+        s = state(page)
+        if s == "READY":
+            return
+        btn = action.get(s)
+        if btn and page.is_enabled(btn):
+            page.click(btn)
+        try:
+            page.wait_for_function(f"{STATE} !== {s!r}", timeout=30000 if s in ("ENABLED", "HOMING") else 10000)
+        except Exception:
+            pass
+    raise AssertionError(f"robot not READY after {timeout_s} s (state {state(page)}): {banner(page)}")
 
 
 def settle(page, timeout_s=10.0) -> float:
@@ -91,13 +94,27 @@ def click_image_px(page, u: float, v: float) -> None:
     page.mouse.click(box["x"] + lay["x"] + u * lay["s"], box["y"] + lay["y"] + v * lay["s"])
 
 
+def blood_mask_of_shown_image(page, console) -> np.ndarray:
+    """What the operator sees as blood in the captured frame (to know where to click)."""
+    from vertip.core.suction.segmentation import segment_blood
+
+    iid = page.evaluate("window.vertip.suction.imageId")
+    r = console.api("GET", f"/api/suction/image/{iid}")
+    assert r.status_code == 200
+    bgr = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    mask = segment_blood(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    assert mask.any(), "the simulated endoscope frame shows no blood"
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8))
+    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return labels == biggest
+
+
 def pick_region(page, mask: np.ndarray | None = None, timeout_ms=30000) -> dict:
     """Click on a blood region (the mask's centroid, or the image centre) and wait for the plan."""
     size = page.evaluate("window.vertip.suction.size")
     if mask is not None and mask.any():
-        vs, us = np.nonzero(mask)
-        k = np.argmin((us - us.mean()) ** 2 + (vs - vs.mean()) ** 2)  # a mask pixel near the centroid
-        u, v = float(us[k]), float(vs[k])
+        depth = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+        v, u = (float(c) for c in np.unravel_index(np.argmax(depth), depth.shape))  # deepest inside the region
     else:
         u, v = size[0] / 2, size[1] / 2
     page.check('input[name="endo-mode"][value="seed"]')
@@ -142,7 +159,12 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     page.wait_for_function("parseFloat(document.getElementById('rate').textContent) > 5", timeout=10000)
     # ABORT is always visible and enabled
     assert page.is_visible("#btn-abort") and page.is_enabled("#btn-abort")
+    page.wait_for_timeout(1500)  # let the scene draw the robot
     shots(page, "loaded")
+    # the 3-D view can be switched off (it renders in software here): later steps run without it
+    page.uncheck("#scene-on")
+    assert page.get_attribute("#scene", "src") is None
+    assert "off" in page.text_content("#scene-msg")
 
 
 def test_state_buttons_follow_the_state_and_explain_why(operator, shots):
@@ -213,6 +235,17 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     page.wait_for_function("document.getElementById('endo').dataset.imageId", timeout=20000)
     assert "640×480" in page.text_content("#img-info")
     shots(page, "uploaded")
+    # load a saved image-to-surface calibration (0.125 mm/px, image centre on the shaft axis)
+    px = [[40, 40], [600, 40], [600, 440], [40, 440], [320, 240]]
+    mm = [[(u - 320) * 0.125, (240 - v) * 0.125, 170.0] for u, v in px]
+    calib = json.dumps({"kind": "vertip-image-calibration", "pixels": px, "rcm_mm": mm}).encode()
+    page.check('input[name="endo-mode"][value="calibrate"]')
+    page.set_input_files("#calib-file", files=[{"name": "calib.json", "mimeType": "application/json", "buffer": calib}])
+    page.wait_for_function("document.getElementById('calib-status').textContent.includes('reprojection error')",
+                           timeout=10000)
+    err_px = float(page.text_content("#calib-status").split("reprojection error")[1].split("px")[0])
+    assert err_px < 0.5  # an exact homography
+    shots(page, "calibrated")
     plan = pick_region(page, scene.mask_gt)
     assert plan["area_mm2"] > 0 and len(plan["path_px"]) >= 2
     assert page.text_content("#st-area") != "—"
@@ -227,7 +260,7 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     shots(page, "plan-finer-grid")
 
 
-def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, shots):
+def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, console, shots):
     page = operator
     ensure_ready(page)
     page.click("#tab-suction")
@@ -235,7 +268,7 @@ def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, shot
     page.wait_for_function("window.vertip.suction.imageId && document.getElementById('img-info').textContent"
                            ".includes('simulated endoscope')", timeout=20000)
     shots(page, "captured")
-    pick_region(page)
+    pick_region(page, blood_mask_of_shown_image(page, console))
     shots(page, "captured-plan")
     assert page.is_enabled("#btn-suction-start"), page.text_content("#suction-why")
     page.click("#btn-suction-start")
@@ -246,10 +279,10 @@ def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, shot
     assert n1 - n0 >= 10, "charts must keep receiving samples at the loop rate"
     assert int(page.get_attribute("#chart-err", "data-draws")) > 0
     shots(page, "suction-running")
-    t0 = time.monotonic()
     page.keyboard.press("Escape")
-    wait_state(page, ["PAUSED", "READY"], 1000)
-    assert time.monotonic() - t0 < 1.0
+    wait_state(page, ["PAUSED", "READY"], 3000)
+    latency_ms = page.evaluate("window.vertip.stateAt - window.vertip.abortAt")  # key press -> state shown
+    assert 0 < latency_ms < 1000
     assert "ABORT" in page.text_content("#log")
     shots(page, "escape-aborted")
 
@@ -297,13 +330,18 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     row.locator('[data-act="report"]').click()
     page.wait_for_selector("#report-table tbody tr", timeout=30000)
     shots(page, "report")
+    page.select_option("#replay-speed", "0.5")  # slow enough to pause and seek before it ends
     row.locator('[data-act="replay"]').click()
     page.wait_for_selector("#replay-badge", state="visible", timeout=10000)
-    page.wait_for_function("window.vertip.recordings.replay && window.vertip.recordings.replay.t_s > 0.3", timeout=10000)
+    page.wait_for_function("window.vertip.recordings.replay && window.vertip.recordings.replay.t_s > 0.2", timeout=10000)
     n0 = int(page.get_attribute("#chart-err", "data-samples") or 0)
     page.wait_for_timeout(600)
     assert int(page.get_attribute("#chart-err", "data-samples") or 0) > n0
     shots(page, "replaying")
+    page.check("#scene-on")  # the replay drives the 3-D view too
+    page.wait_for_function(f"(document.getElementById('scene').src || '').startsWith({console.viser_url!r})")
+    page.wait_for_timeout(1500)
+    shots(page, "replaying-3d")
     page.click("#btn-replay-play")  # pause
     page.wait_for_function("window.vertip.recordings.replay.paused === true", timeout=5000)
     page.evaluate("(() => { const s = document.getElementById('replay-seek'); s.value = '0.5';"

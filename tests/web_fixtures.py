@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import queue
+import shutil
 import subprocess
 import sys
 import threading
@@ -51,6 +52,8 @@ def _reader(stream, q: "queue.Queue[str]", sink: list[str]) -> None:
 def start_console(tmp: Path, *extra: str, timeout_s: float = 60.0) -> Console:
     rec = tmp / "recordings"
     rec.mkdir(parents=True, exist_ok=True)
+    for demo in sorted((ROOT / "recordings").glob("*.jsonl")):  # the shipped demo recording(s)
+        shutil.copy(demo, rec / demo.name)
     cmd = [sys.executable, "-u", "-m", "vertip.server.cli", "serve", "--port", "0", "--token", TOKEN,
            "--recordings", str(rec), *extra]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}

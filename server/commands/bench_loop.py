@@ -192,7 +192,8 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                            "max": round(max(compute), 3) if compute else None},
             "abort_latency_ms": {"server_p50": st1.get("abort_ms_p50"), "server_p99": st1.get("abort_ms_p99"),
                                  "rest_roundtrip_p50": _pct(abort_rt_ms, 50), "rest_roundtrip_p99": _pct(abort_rt_ms, 99),
-                                 "n": len(abort_rt_ms), "tick_ms": round(nominal, 3)},
+                                 "n": len(abort_rt_ms), "tick_ms": round(nominal, 3),
+                                 "ticks_to_apply_max": st1.get("abort_ticks_max")},
             "telemetry_latency_ms": {"p50": _pct(lat_ms, 50), "p99": _pct(lat_ms, 99), "n": len(lat_ms),
                                      "clients": args.clients, "gaps_ticks": gaps[0]},
             "status_requests": {"n": len(status_ms), "p50_ms": _pct(status_ms, 50), "p99_ms": _pct(status_ms, 99)},
@@ -204,7 +205,7 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
             out["targets_20hz"] = {
                 "period_error_p99_le_5ms": bool(out["period_error_ms"]["p99"] is not None and out["period_error_ms"]["p99"] <= 5.0),
                 "no_missed_ticks": out["missed_ticks"] == 0,
-                "abort_within_one_tick": bool(st1.get("abort_ms_p99") is not None and st1["abort_ms_p99"] <= nominal),
+                "abort_within_one_tick": bool(st1.get("abort_ticks_max") is not None and st1["abort_ticks_max"] <= 1),
                 "telemetry_p99_le_30ms": bool(out["telemetry_latency_ms"]["p99"] is not None
                                               and out["telemetry_latency_ms"]["p99"] <= 30.0),
             }
