@@ -98,7 +98,7 @@ class Console {
     b.dataset.level = level;
     b.hidden = false;
     clearTimeout(this.bannerTimer);
-    if (ms) this.bannerTimer = setTimeout(() => { if (!this.faultBanner) b.hidden = true; }, ms);
+    if (ms) this.bannerTimer = setTimeout(() => { b.hidden = true; }, ms);
   }
 
   /** Run an API call with the error shown to the operator; returns the result or null. */
@@ -116,8 +116,11 @@ class Console {
     if (!s || s === this.state) return;
     const prev = this.state;
     this.state = s;
+    this.stateAt = performance.now();
     this.headerDirty = true;
     if (prev !== "UNKNOWN") this.log(s === "FAULT" ? "error" : "info", `state ${prev} → ${s}`, { kind: "state" });
+    if (s !== "FAULT") this.setFault(null);
+    else if (!this.status || this.status.state !== "FAULT") this.setFault({ kind: "", detail: "see the event log" });
     this.emit("state", s);
     this.refreshGates();
   }
@@ -219,11 +222,12 @@ class Console {
     }
   }
 
+  /** The fault stays on screen (its own banner) for as long as the robot is in FAULT. */
   setFault(f) {
-    const had = this.faultBanner;
-    this.faultBanner = f ? `FAULT — ${f.kind ? f.kind + ": " : ""}${f.detail || ""} Reset once the cause is cleared.` : null;
-    if (this.faultBanner) this.banner(this.faultBanner, "error", 0);
-    else if (had) $("banner").hidden = true;
+    const el = $("fault");
+    const text = f ? `FAULT — ${f.kind ? f.kind + ": " : ""}${f.detail || ""}. Clear the cause, then press Reset.` : "";
+    if (text !== el.textContent) el.textContent = text;
+    el.hidden = !f;
   }
 
   setScene(url) {
@@ -234,6 +238,22 @@ class Console {
     }
     if (this.sceneUrl === url) return;
     this.sceneUrl = url;
+    this.showScene($("scene-on").checked);
+  }
+
+  /** Load or unload the viser iframe (unloading stops its software-WebGL rendering). */
+  showScene(on) {
+    const frame = $("scene"), msg = $("scene-msg");
+    const url = this.sceneUrl;
+    if (!on) {
+      frame.removeAttribute("src");
+      frame.hidden = true;
+      msg.hidden = false;
+      msg.textContent = "3-D view is off (tick \"show\" to load it).";
+      return;
+    }
+    frame.hidden = false;
+    if (!url) return;
     const u = new URL(url, window.location.href);
     // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it.
     if (!u.searchParams.has("initialCameraPosition")) {
@@ -348,6 +368,7 @@ class Console {
   }
 
   async abort(source) {
+    this.abortAt = performance.now();
     this.log("warning", `ABORT requested (${source})`, { kind: "abort" });
     // The socket path lands on the next tick even if REST is slow; REST confirms.
     const sent = this.telemetry && this.telemetry.send({ type: "abort" });
@@ -424,6 +445,12 @@ async function boot() {
   $("gate").hidden = true;
   $("app").hidden = false;
   initTabs();
+  const sceneOn = $("scene-on");
+  sceneOn.checked = localStorage.getItem("vertip.scene") !== "off";
+  sceneOn.addEventListener("change", () => {
+    localStorage.setItem("vertip.scene", sceneOn.checked ? "on" : "off");
+    app.showScene(sceneOn.checked);
+  });
 
   app.charts = {
     err: new StripChart($("chart-err"), { series: [{ label: "error", color: "#0b7a75" }], band: { lo: 0, hi: 5 }, unit: "mm", yMaxMin: 6 }),

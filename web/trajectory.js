@@ -199,6 +199,7 @@ export function parseCsv(text, zDefault) {
 
 function summarise(rep) {
   return Object.entries(rep).filter(([, v]) => typeof v === "number" || typeof v === "boolean")
-    .slice(0, 4).map(([k, v]) => `${k.replace(/_/g, " ")} ${typeof v === "number" ? fmtNum(v, 2) : v}`).join(", ");
+    .filter(([k]) => !/^n_points$/.test(k)).slice(0, 4)
+    .map(([k, v]) => `${k.replace(/_/g, " ")} ${typeof v === "number" ? (Number.isInteger(v) ? v : fmtNum(v, 2)) : v}`).join(", ");
 }
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
