@@ -65,10 +65,35 @@ class _TooLarge(Exception):
     pass
 
 
+def _load_camera_to_rcm(path: str):
+    import json
+
+    import numpy as np
+
+    from vertip.core.errors import ConfigError
+
+    try:
+        data = json.loads(Path(path).read_text())
+        h = np.asarray(data["camera_to_rcm"] if isinstance(data, dict) else data, float)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"camera calibration {path}: {exc}; expected JSON {{\"camera_to_rcm\": 4x4}}") from None
+    if h.shape != (4, 4) or not np.all(np.isfinite(h)):
+        raise ConfigError(f"camera calibration {path}: camera_to_rcm must be a finite 4x4 matrix")
+    return h
+
+
 def make_rig(config: ServerConfig):
     if config.hardware:
-        from vertip.drivers.hardware import open_rig  # lazy: SDKs load only for the real rig
-        return open_rig(config.hardware)
+        from vertip.core.errors import ConfigError
+        from vertip.drivers.hardware import make_hardware_rig  # lazy: SDKs load only for the real rig
+        from vertip.drivers.hwconfig import load_hardware_config
+
+        if not config.camera_calibration:
+            raise ConfigError("--hardware needs --camera-calibration FILE (JSON {\"camera_to_rcm\": 4x4}, "
+                              "p_rcm = H @ p_cam) so the tracker can map markers into the RCM frame")
+        rig = make_hardware_rig(load_hardware_config(config.hardware, config.geometry), config.geometry)
+        rig.camera_to_rcm = _load_camera_to_rcm(config.camera_calibration)
+        return rig
     from vertip.drivers.sim import make_sim_rig
     return make_sim_rig(config.geometry, scenario=config.scenario, seed=config.seed, camera_fps=config.camera_fps)
 

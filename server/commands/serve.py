@@ -7,6 +7,7 @@ import socket
 import sys
 from pathlib import Path
 
+from vertip.core.errors import VertipError
 from vertip.server.config import ServerConfig
 
 
@@ -19,6 +20,8 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper", help="simulator scenario")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--hardware", default=None, metavar="FILE", help="run the real rig described by this TOML")
+    p.add_argument("--camera-calibration", default=None, metavar="FILE",
+                   help="hardware: JSON {\"camera_to_rcm\": 4x4} camera pose in the RCM frame")
     p.add_argument("--no-viser", action="store_true", help="do not start the 3-D scene server")
     p.add_argument("--viser-port", type=int, default=0, help="viser port (0 = any free port)")
 
@@ -26,7 +29,7 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
     return ServerConfig(host=args.host, port=args.port, token=args.token, rate_hz=args.rate_hz,
                         recordings_dir=Path(args.recordings), scenario=args.scenario, seed=args.seed,
-                        hardware=args.hardware, viser=not args.no_viser, viser_port=args.viser_port).with_token()
+                        hardware=args.hardware, camera_calibration=args.camera_calibration, viser=not args.no_viser, viser_port=args.viser_port).with_token()
 
 
 def register(subparsers) -> None:
@@ -75,6 +78,8 @@ def main(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     except OSError as exc:
+        if isinstance(exc, VertipError):
+            raise
         print(f"vertip serve: {exc} (is port {config.port} in use? try --port 0)", file=sys.stderr)
         return 1
     return 0
