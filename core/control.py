@@ -194,6 +194,10 @@ class OnlineModel:
         self.p = (self.p - np.outer(k, px)) / self.lam
         self.n += 1
 
+    def predict(self, u_cmd: np.ndarray) -> np.ndarray:
+        out = np.append(u_cmd, 1.0) @ self.theta
+        return out if np.all(np.isfinite(out)) else u_cmd
+
     def invert(self, u_d: np.ndarray) -> np.ndarray:
         m, b = self.theta[:4].T, self.theta[4]
         if self.n < 20 or not np.all(np.isfinite(m)) or np.linalg.cond(m) > 10:
@@ -242,7 +246,10 @@ class TipController:
     def model_markers_mm(self) -> dict[str, np.ndarray]:
         """Marker positions predicted from the commanded configuration through a nominal lag
         (pass to TipEstimator.update(model_points_mm=...) for occlusion bridging)."""
-        pose = forward(self.geometry, u_to_psi(self._u_lag), self._last_h)
+        u = self._u_lag
+        if self.config.law == "improved" and self.config.adapt and self._model.n >= 20:
+            u = self._model.predict(u)  # the learnt plant map: the residual left is small and slow
+        pose = forward(self.geometry, u_to_psi(u), self._last_h)
         tips, t = pose.seg_tips_mm, pose.tip_rotation[:, 2]
         o1, o2 = NOZZLE_MARKER_OFFSETS_MM
         return {"seg1_tip": tips[0], "seg2_tip": tips[1], "tip_marker_1": tips[1] + o1 * t,

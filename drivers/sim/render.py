@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from vertip.core.calibration import DEFAULT_BOARD
 from vertip.core.plant import PlantState
 from vertip.core.tracking import DEFAULT_MARKER_SPECS
 from vertip.core.types import D435_640x480, Intrinsics
@@ -25,10 +26,8 @@ NOZZLE_RADIUS_MM = 2.0
 TUBE_RGB = (165, 160, 150)
 SHAFT_RGB = (120, 125, 130)
 BENCH_RGB = (38, 40, 46)
-BOARD_SQUARES = (5, 7)
-BOARD_SQUARE_MM = 20.0
-BOARD_MARKER_MM = 15.0
-BOARD_DICT = cv2.aruco.DICT_4X4_50
+BOARD_SQUARES = DEFAULT_BOARD.squares
+BOARD_SQUARE_MM = DEFAULT_BOARD.square_mm
 
 
 def look_at(eye_rcm, target_rcm, down_rcm=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -47,8 +46,7 @@ def look_at(eye_rcm, target_rcm, down_rcm=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 
 def make_board() -> cv2.aruco.CharucoBoard:
-    return cv2.aruco.CharucoBoard(BOARD_SQUARES, BOARD_SQUARE_MM, BOARD_MARKER_MM,
-                                  cv2.aruco.getPredefinedDictionary(BOARD_DICT))
+    return DEFAULT_BOARD.board()
 
 
 def default_board_to_rcm() -> np.ndarray:
@@ -108,13 +106,18 @@ class SceneRenderer:
         # board-plane mm -> image pixel of the board picture
         corners_mm = np.array([[-margin_mm, -margin_mm], [w_mm + margin_mm, -margin_mm],
                                [w_mm + margin_mm, h_mm + margin_mm], [-margin_mm, h_mm + margin_mm]])
-        src = (corners_mm + margin_mm) * px_per_mm
+        src = (corners_mm + margin_mm) * px_per_mm - 0.5  # pixel centres sit at +0.5
         p_rcm = np.c_[corners_mm, np.zeros(4), np.ones(4)] @ self.board_to_rcm.T
         dst = self.project(self.to_cam(p_rcm[:, :3]))
         hom = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
         k = self.intrinsics
-        warped = cv2.warpPerspective(img, hom, (k.width, k.height), flags=cv2.INTER_AREA, borderValue=0)
-        mask = cv2.warpPerspective(np.full(img.shape, 255, np.uint8), hom, (k.width, k.height), borderValue=0) > 128
+        ss = 4  # supersample, then area-average: no aliasing bias on the corners
+        up = np.diag([ss, ss, 1.0]) @ np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]]) @ hom
+        up = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]]) @ up
+        big = cv2.warpPerspective(img, up, (k.width * ss, k.height * ss), flags=cv2.INTER_LINEAR, borderValue=0)
+        bigm = cv2.warpPerspective(np.full(img.shape, 255, np.uint8), up, (k.width * ss, k.height * ss), borderValue=0)
+        warped = cv2.resize(big, (k.width, k.height), interpolation=cv2.INTER_AREA)
+        mask = cv2.resize(bigm, (k.width, k.height), interpolation=cv2.INTER_AREA) > 128
         shade = (warped.astype(np.float32) * 0.85 + 20).astype(np.uint8)
         self._bg_rgb[mask] = shade[mask][:, None]
         # depth of the board plane along each pixel ray
