@@ -47,6 +47,12 @@ class Console {
   emit(ev, data) { for (const fn of this.listeners[ev] || []) fn(data); }
 
   /** null when allowed, otherwise the reason shown next to / on the control. */
+  /** The reason without the "now STATE" suffix (for the compact hint line). */
+  whyShort(action) {
+    const r = this.why(action);
+    return r ? r.replace(/ — now [A-Z]+$/, "") : r;
+  }
+
   why(action) {
     const g = GATES[action];
     if (!g) return null;
@@ -214,6 +220,10 @@ class Console {
       if (s.control !== undefined) this.setControl(s.control ? s.control.holder ?? null : null);
       this.setScene(s.viser_url);
       this.setFault(s.state === "FAULT" ? s.fault : null);
+      if (!this.historyShown && Array.isArray(s.events)) {
+        this.historyShown = true; // what happened before this page opened
+        for (const ev of s.events) this.log(ev.level || "info", `(earlier, t=${Number(ev.t_s).toFixed(1)} s) ${ev.message || ev.kind}`, { kind: ev.kind, t_s: ev.t_s });
+      }
       this.headerDirty = true;
       this.emit("status", s);
     } catch (e) {
@@ -351,7 +361,7 @@ class Console {
     const parts = [];
     for (const [id, action] of [["btn-enable", "enable"], ["btn-home", "home"], ["btn-reset", "reset"], ["btn-disable", "disable"]]) {
       const r = this.gate($(id), action);
-      if (r && !r.startsWith("read-only") && action !== "disable") parts.push(`${$(id).textContent}: ${r}`);
+      if (r && !r.startsWith("read-only") && action !== "disable") parts.push(`${$(id).textContent} ${this.whyShort(action)}`);
     }
     const next = { DISABLED: "Next: Enable", ENABLED: "Next: Home", READY: "Ready: jog, plan suction or run a trajectory",
       RUNNING: "Running — Pause or ABORT (Esc)", PAUSED: "Paused — Resume or ABORT", FAULT: "Fault — clear the cause, then Reset",

@@ -58,7 +58,9 @@ export function initSuction(app) {
     S.imageId = r.image_id;
     S.size = [r.width, r.height];
     S.calibrated = !!r.calibrated;
-    S.planId = null; S.plan = null; S.selection = null;
+    S.planId = null; S.plan = null; S.selection = null; S.homographyInv = null;
+    S.homography = Array.isArray(r.homography) ? r.homography : null; // image -> surface, when the server sends it
+    view.tipPx = null;
     view.setImage(bmp, S.size);
     $("endo").dataset.imageId = r.image_id;
     $("img-info").textContent = `${label} · ${r.width}×${r.height} px · id ${r.image_id}`;
@@ -120,8 +122,11 @@ export function initSuction(app) {
     if (!r) return;
     S.calibrated = true;
     S.homography = r.homography;
+    S.homographyInv = null;
     const e = r.reprojection_error_px;
-    $("calib-status").textContent = `calibrated from ${pixels.length} points · reprojection error ${fmtNum(e, 2)} px`;
+    $("calib-status").textContent = `calibrated from ${pixels.length} points · reprojection error ${fmtNum(e, 2)} px` +
+      (Number.isFinite(r.reprojection_max_px) ? ` (max ${fmtNum(r.reprojection_max_px, 2)} px)` : "") +
+      (Number.isFinite(r.transfer_error_mm) ? ` · ${fmtNum(r.transfer_error_mm, 2)} mm on the surface` : "");
     app.log(e > 5 ? "warning" : "info", `calibration: reprojection error ${fmtNum(e, 2)} px (${pixels.length} points)`, { kind: "calibration" });
     if (S.selection) plan();
   }
@@ -222,10 +227,32 @@ export function initSuction(app) {
   renderCalib();
 
   app.on("tick", (m) => {
+    // live tip on the image, through the inverse of the image->surface homography
+    if (S.homography && m.tip_mm && S.imageId) {
+      const p = project(S.homographyInv ||= invert3(S.homography), m.tip_mm[0], m.tip_mm[1]);
+      view.tipPx = p;
+      view.redraw();
+    }
     const run = m.run;
     const bar = $("suction-progress");
     const mine = run && (run.kind === "suction" || (S.runId && run.run_id === S.runId));
     bar.hidden = !mine;
     if (mine) bar.value = run.progress || 0;
   });
+}
+
+function invert3(m) {
+  const [[a, b, c], [d, e, f], [g, h, i]] = m;
+  const A = e * i - f * h, B = -(d * i - f * g), C = d * h - e * g;
+  const det = a * A + b * B + c * C;
+  if (!Number.isFinite(det) || Math.abs(det) < 1e-12) return null;
+  return [[A / det, -(b * i - c * h) / det, (b * f - c * e) / det],
+    [B / det, (a * i - c * g) / det, -(a * f - c * d) / det],
+    [C / det, -(a * h - b * g) / det, (a * e - b * d) / det]];
+}
+function project(m, x, y) {
+  if (!m) return null;
+  const w = m[2][0] * x + m[2][1] * y + m[2][2];
+  if (!Number.isFinite(w) || Math.abs(w) < 1e-12) return null;
+  return [(m[0][0] * x + m[0][1] * y + m[0][2]) / w, (m[1][0] * x + m[1][1] * y + m[1][2]) / w];
 }
