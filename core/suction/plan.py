@@ -17,7 +17,7 @@ from vertip.core.config import DEFAULT_GEOMETRY, RobotGeometry
 from vertip.core.errors import InvalidInputError, UnreachableError
 
 from . import level
-from .homography import CalibrationRequiredError, PlaneHomography, apply_h
+from .homography import CalibrationRequiredError, PlaneHomography
 from .image import DEFAULT_MAX_PIXELS, as_rgb_uint8, downscale, to_orig_px, to_work_px, work_scale
 from .planning import coverage_fraction, plan_coverage
 from .regions import Polygon, RegionSpec, Seed, select_region

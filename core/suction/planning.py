@@ -11,7 +11,8 @@ Raster coordinates are continuous (x, y) = (column, row); pixel j spans [j, j + 
    marked as transit (piece index -1);
 3. connect the cell centres (line 14) and smooth them with a cubic spline through the knots
    (line 15, interp1 'spline'); every knot span whose spline leaves the allowed set (region
-   dilated by ``tol`` and inside ``hard``) falls back to PCHIP, then to the straight polyline.
+   dilated by ``tol`` and inside ``hard``) falls back to PCHIP, then to the straight line, and
+   where even that leaves it, to the shortest 4-connected route through allowed raster pixels.
 """
 from __future__ import annotations
 
@@ -324,6 +325,15 @@ def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
             j = int(np.clip(np.floor(knots[k, 0]), 0, region.shape[1] - 1))
             knots[k] = (ix[i, j] + 0.5, iy[i, j] + 0.5)
     kp = np.array(piece_of)
+    # Cells of one 8-connected grid piece can hold blood that is not connected even within the
+    # tolerance (two pools touching only at a cell corner): such a step becomes a transit hop.
+    allowed = (checker.dist <= tol) & (hard if hard is not None else True)
+    _, comp = cv2.connectedComponents(allowed.astype(np.uint8), connectivity=4)
+    ki = np.clip(np.floor(knots[:, 1]).astype(int), 0, region.shape[0] - 1)
+    kj = np.clip(np.floor(knots[:, 0]).astype(int), 0, region.shape[1] - 1)
+    kc = comp[ki, kj]
+    split = np.flatnonzero((kc[1:] != kc[:-1]) & (kp[1:] >= 0)) + 1
+    kp[split] = -1
     step = 0.25 * min(ch, cw)
     chunks = []
     n_tot = n_p = n_l = 0

@@ -35,6 +35,7 @@ class PoolState:
     time_band_possible_s: float = 0.0
     last_immersion_mm: float = float("nan")
     pieces: tuple[np.ndarray, ...] = ()  # flat cell indices of each connected pool
+    unsettled: frozenset = frozenset()  # pools not yet at their level surface (to relax)
 
     @property
     def volume_mm3(self) -> float:
@@ -153,6 +154,7 @@ def step_pool(pool: PoolState, *, tip_mm: np.ndarray, dt_s: float, work_plane_z_
     ia, ib, ja, jb = max(0, i0), min(r, i0 + n), max(0, j0), min(c, j0 + n)
     immersion, local_h = -math.inf, 0.0
     removed = 0.0
+    touched = set(pool.unsettled)
     if ia < ib and ja < jb:
         yy = pool.origin_mm[1] + (np.arange(ia, ib) + 0.5) * pool.cell_mm - tip[1]
         xx = pool.origin_mm[0] + (np.arange(ja, jb) + 0.5) * pool.cell_mm - tip[0]
@@ -177,25 +179,32 @@ def step_pool(pool: PoolState, *, tip_mm: np.ndarray, dt_s: float, work_plane_z_
                 share = np.minimum(win, w * (take / a) / total)
                 win -= share
                 removed = float(share.sum() * a)
+                touched.add(int(mine) - 1)
     depth[ia:ib, ja:jb] = win if ia < ib and ja < jb else depth[ia:ib, ja:jb]
     alpha = 1.0 - math.exp(-dt_s / relax_tau_s) if relax_tau_s > 0 else 1.0
     flat, floor = depth.ravel(), pool.floor_mm.ravel()
-    for idx in pool.pieces:
+    unsettled = set()
+    for k in touched:  # only pools that were drained or are still levelling need work
+        idx = pool.pieces[k]
         f = floor[idx]
-        vol = float(flat[idx].sum() * a)
+        d = flat[idx]
+        vol = float(d.sum() * a)
         if f.max() - f.min() < 1e-9:  # flat floor: the level surface is a uniform depth
             eq = np.full(len(idx), vol / (a * len(idx)))
         else:
             eq = _equilibrium(f, vol, a)
-        flat[idx] += alpha * (eq - flat[idx])
-    depth = np.maximum(flat.reshape(depth.shape), 0.0)
+        new_d = np.maximum(d + alpha * (eq - d), 0.0)
+        flat[idx] = new_d
+        if np.abs(eq - new_d).max() > 1e-7:
+            unsettled.add(k)
+    depth = flat.reshape(depth.shape)
     possible = suction_on and local_h >= floor_margin_mm + band_mm[0]
     in_band = possible and band_mm[0] <= immersion <= band_mm[1]
     return replace(pool, depth_mm=depth, t_s=pool.t_s + dt_s, removed_mm3=pool.removed_mm3 + removed,
                    time_immersed_s=pool.time_immersed_s + (dt_s if immersion > 0 else 0.0),
                    time_in_band_s=pool.time_in_band_s + (dt_s if in_band else 0.0),
                    time_band_possible_s=pool.time_band_possible_s + (dt_s if possible else 0.0),
-                   last_immersion_mm=immersion)
+                   last_immersion_mm=immersion, unsettled=frozenset(unsettled))
 
 
 def render_top_view(pool: PoolState, homography: PlaneHomography, size: tuple[int, int] = (640, 480), *,

@@ -7,6 +7,7 @@ uses the pool model on the ground-truth mask and an ideal tip following the robu
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import cv2
@@ -26,28 +27,32 @@ def _stats(v) -> dict:
             "p50": float(np.median(a)), "max": float(a.max())} if len(a) else {}
 
 
-def _gt_coverage(plan, gt: np.ndarray, hom, rho_max: float, radius_mm: float) -> float:
-    """Fraction of reachable ground-truth blood pixels within the footprint radius of the sucking path."""
-    h, w = gt.shape
+def _plane_grid(hom, shape):
+    h, w = shape
     uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-    xy = hom.to_plane(np.column_stack([uu.ravel(), vv.ravel()])).reshape(h, w, 2)
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    return hom.to_plane(uv).reshape(h, w, 2), hom.mm_per_px(uv).reshape(h, w)
+
+
+def _gt_coverage(plan, gt: np.ndarray, grid, rho_max: float, radius_mm: float) -> float:
+    """Fraction of reachable ground-truth blood pixels within the footprint radius of the sucking path."""
+    xy, mmpp = grid
     reach = gt & (np.hypot(xy[..., 0], xy[..., 1]) <= rho_max)
     if not reach.any():
         return float("nan")
-    canvas = np.full((h, w), 255, np.uint8)
+    canvas = np.full(gt.shape, 255, np.uint8)
     pts = np.round(plan.path_px * 16).astype(np.int32)
     for a, b, p in zip(pts[:-1], pts[1:], plan.piece[1:]):
         if p >= 0:
             cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), 0, 1, cv2.LINE_8, shift=4)
     dist_px = cv2.distanceTransform(canvas, cv2.DIST_L2, 5)
-    mmpp = hom.mm_per_px(np.column_stack([uu.ravel(), vv.ravel()])).reshape(h, w)
     return float(np.mean(dist_px[reach] * mmpp[reach] <= radius_mm + 0.5 * mmpp[reach]))
 
 
 def run(args: argparse.Namespace) -> dict:
     from vertip.core.config import DEFAULT_GEOMETRY
     from vertip.core.ik import plane_reach_mm
-    from vertip.core.suction import homography_from_pose, iou, plan_suction, segment_blood, top_view_pose
+    from vertip.core.suction import homography_from_pose, iou, plan_suction, segment_blood, top_view_pose  # noqa: E501
     from vertip.core.suction.pool import pool_from_image_mask
     from vertip.core.suction.scenes import make_scene
     from vertip.core.suction.sim import simulate_suction
@@ -60,16 +65,18 @@ def run(args: argparse.Namespace) -> dict:
     r, t = top_view_pose(120.0, z)
     hom = homography_from_pose(D435_640x480, r, t, z)
     iou_paper, iou_robust, cov, cov_gt, length, t_plan, reach_frac, excursion, fallback = [], [], [], [], [], [], [], [], []
-    scenes, plans = [], []
+    scenes, plans, c_plan, c_big = [], [], [], []
+    grid = _plane_grid(hom, (480, 640))
     for k in range(args.scenes):
         sc = make_scene(args.seed + k)
         iou_paper.append(iou(segment_blood(sc.image_rgb, method="paper"), sc.mask_gt))
-        iou_robust.append(iou(segment_blood(sc.image_rgb, method="robust"), sc.mask_gt))
-        t0 = time.perf_counter()
-        plan = plan_suction(sc.image_rgb, homography=hom, geometry=geom)
+        t0, c0 = time.perf_counter(), time.process_time()
+        plan = plan_suction(sc.image_rgb, homography=hom, geometry=geom)  # robust, all blood
         t_plan.append(time.perf_counter() - t0)
+        c_plan.append(time.process_time() - c0)
+        iou_robust.append(iou(plan.mask, sc.mask_gt))  # the plan's mask is the robust segmentation
         cov.append(plan.coverage)
-        cov_gt.append(_gt_coverage(plan, sc.mask_gt, hom, rho_max, plan.footprint_mm / 2))
+        cov_gt.append(_gt_coverage(plan, sc.mask_gt, grid, rho_max, plan.footprint_mm / 2))
         length.append(plan.path_length_mm)
         reach_frac.append(plan.reachable_fraction)
         excursion.append(plan.max_excursion_mm)
@@ -83,9 +90,10 @@ def run(args: argparse.Namespace) -> dict:
     for k in range(args.big):
         base = make_scene(args.seed + 1000 + k, (960, 540))
         img = cv2.resize(base.image_rgb, (3840, 2160), interpolation=cv2.INTER_LINEAR)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan_suction(img, homography=hom_big, geometry=geom)
         t_big.append(time.perf_counter() - t0)
+        c_big.append(time.process_time() - c0)
     removed, band, immersed, durations, t_sim = [], [], [], [], []
     for sc, plan in zip(scenes, plans):
         pool = pool_from_image_mask(sc.mask_gt, hom, initial_height_mm=3.0)
@@ -108,7 +116,10 @@ def run(args: argparse.Namespace) -> dict:
         "linear_fallback_span_fraction": _stats(fallback),
         "plan_time_s": {"640x480_p50": float(np.median(t_plan)), "640x480_max": float(np.max(t_plan)),
                         "3840x2160_p50": float(np.median(t_big)) if t_big else None,
-                        "3840x2160_max": float(np.max(t_big)) if t_big else None},
+                        "3840x2160_max": float(np.max(t_big)) if t_big else None,
+                        "cpu_640x480_p50": float(np.median(c_plan)),
+                        "cpu_3840x2160_p50": float(np.median(c_big)) if c_big else None,
+                        "load_average_1min": os.getloadavg()[0]},
         "simulated_suction": {
             "runs": len(removed), "fraction_removed": _stats(removed),
             "fraction_in_band_while_achievable": _stats(band),
