@@ -223,13 +223,11 @@ def render_top_view(pool: PoolState, homography: PlaneHomography, size: tuple[in
         raise InvalidInputError(f"background must be {(h, w, 3)}, got {background.shape}")
     uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     xy = apply_h(homography.H, np.column_stack([uu.ravel(), vv.ravel()]))
-    j = np.floor((xy[:, 0] - pool.origin_mm[0]) / pool.cell_mm).astype(int)
-    i = np.floor((xy[:, 1] - pool.origin_mm[1]) / pool.cell_mm).astype(int)
-    r, c = pool.depth_mm.shape
-    ok = (i >= 0) & (i < r) & (j >= 0) & (j < c)
-    d = np.zeros(h * w)
-    d[ok] = pool.depth_mm[i[ok], j[ok]]
-    d = d.reshape(h, w)
+    # Bilinear lookup of the height field (cell centres at +0.5) so pool edges are smooth.
+    mx = ((xy[:, 0] - pool.origin_mm[0]) / pool.cell_mm - 0.5).reshape(h, w).astype(np.float32)
+    my = ((xy[:, 1] - pool.origin_mm[1]) / pool.cell_mm - 0.5).reshape(h, w).astype(np.float32)
+    d = cv2.remap(pool.depth_mm.astype(np.float32), mx, my, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).astype(float)
     alpha = (1.0 - np.exp(-d / 0.35))[:, :, None]
     blood = np.array([125.0, 14.0, 18.0]) * (1.0 - 0.3 * np.clip(d / 4.0, 0, 1))[:, :, None]
     img = background.astype(float) * (1 - alpha) + blood * alpha

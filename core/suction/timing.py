@@ -33,9 +33,10 @@ def time_path(xy_mm: np.ndarray, piece: np.ndarray, piece_area_mm2: dict[int, fl
         h = np.maximum(0.0, initial_height_mm - rate * elapsed)
         tip_z[idx] = np.minimum(work_plane_z_mm - h + depth_mm, work_plane_z_mm - floor_margin_mm)
     z_lift = work_plane_z_mm - initial_height_mm - depth_mm
+    hops = set(landing.tolist())
     out_xy, out_piece, out_z, out_dt = [], [], [], []
     for i in range(n):
-        if i in set(landing.tolist()):
+        if i in hops:
             # lift, travel, dip with the pump off; the pump starts at the duplicated landing point
             out_xy += [xy[i - 1], xy[i], xy[i], xy[i]]
             out_piece += [-1, -1, -1, owner[i]]
