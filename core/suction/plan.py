@@ -285,7 +285,8 @@ def _plan_metric(picked, full_mask, sxy, scale, hom: PlaneHomography, geometry: 
     r = np.hypot(xy[:, 0], xy[:, 1])
     over = r > rho_max
     xy[over] *= (rho_max / r[over])[:, None]
-    px = to_orig_px(hom.to_image(xy), sxy)
+    under = (r < rho_min) & (r > 0)
+    xy[under] *= (rho_min / r[under])[:, None]
     seg = np.linalg.norm(np.diff(xy, axis=0), axis=1) if len(xy) > 1 else np.zeros(0)
     length = float(seg.sum())
     suck_len = float(seg[suck[1:]].sum()) if len(seg) else 0.0
