@@ -84,6 +84,11 @@ def settle(page, timeout_s=10.0) -> float:
     raise AssertionError("the tip did not settle after jogging")
 
 
+def dismiss_banner(page) -> None:
+    if page.is_visible("#banner"):
+        page.click("#banner .banner-close")
+
+
 def banner(page) -> str:
     return page.text_content("#banner") if page.is_visible("#banner") else ""
 
@@ -118,6 +123,7 @@ def pick_region(page, mask: np.ndarray | None = None, timeout_ms=30000) -> dict:
     else:
         u, v = size[0] / 2, size[1] / 2
     page.check('input[name="endo-mode"][value="seed"]')
+    dismiss_banner(page)
     click_image_px(page, u, v)
     page.wait_for_function("document.getElementById('endo').dataset.planId || "
                            "!document.getElementById('banner').hidden", timeout=timeout_ms)
@@ -173,7 +179,7 @@ def test_state_buttons_follow_the_state_and_explain_why(operator, shots):
         assert page.is_enabled("#btn-enable")
         assert page.is_disabled("#btn-home")
         assert "ENABLED" in page.get_attribute("#btn-home", "title")
-        assert "Home:" in page.text_content("#hint")  # inline explanation, not only a tooltip
+        assert "Home needs ENABLED" in page.text_content("#hint")  # inline explanation, not only a tooltip
         shots(page, "disabled")
     assert page.is_disabled("#btn-reset")
     assert "fault" in page.get_attribute("#btn-reset", "title")
@@ -212,6 +218,7 @@ def test_server_4xx_message_is_shown_verbatim(operator, console, shots):
     page.wait_for_function("document.getElementById('traj-name').options.length > 1")
     page.select_option("#traj-name", "oval")
     page.fill("#traj-duration", "700")  # the server allows at most 600 s
+    dismiss_banner(page)
     page.click("#btn-traj-preview")
     page.wait_for_selector("#banner", state="visible")
     r = console.api("POST", "/api/trajectories/preview", json={"name": "oval", "duration_s": 700})
@@ -258,6 +265,18 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     page.wait_for_function(f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {plan['plan_id']!r}",
                            timeout=30000)
     shots(page, "plan-finer-grid")
+    # or draw a polygon around the pool: corners of its bounding box, closed on the first corner
+    before = page.evaluate("window.vertip.suction.plan.plan_id")
+    vs, us = np.nonzero(scene.mask_gt)
+    u0, u1, v0, v1 = us.min() - 8, us.max() + 8, vs.min() - 8, vs.max() + 8
+    page.check('input[name="endo-mode"][value="polygon"]')
+    for u, v in ((u0, v0), (u1, v0), (u1, v1), (u0, v1), (u0, v0)):
+        click_image_px(page, float(u), float(v))
+    page.wait_for_function(f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {before!r}",
+                           timeout=30000)
+    assert page.evaluate("window.vertip.endoscope.polygonClosed")
+    assert page.evaluate("window.vertip.suction.plan.area_mm2") > 0
+    shots(page, "plan-polygon")
 
 
 def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, console, shots):
@@ -356,6 +375,8 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
 
 def test_second_browser_is_read_only_and_told_who_holds_control(browser, console, operator, shots):
     ctx = browser.new_context(viewport=VIEWPORT)
+    # this viewer keeps the 3-D view off: a second software-WebGL scene would starve this small CI machine
+    ctx.add_init_script("localStorage.setItem('vertip.scene', 'off')")
     page = ctx.new_page()
     page.goto(console.url)
     page.wait_for_function(f"{STATE} !== 'UNKNOWN'", timeout=20000)
@@ -363,12 +384,14 @@ def test_second_browser_is_read_only_and_told_who_holds_control(browser, console
                            "document.getElementById('control').textContent.includes('held by')", timeout=10000)
     operator_id = operator.evaluate("window.vertip.api.client")
     assert operator_id in page.text_content("#control")
-    for sel in ("#btn-enable", "#btn-home", "#btn-reset", '[data-jog="1,0,0"]', "#btn-traj-run", "#btn-suction-start"):
+    for sel in ("#btn-enable", "#btn-home", "#btn-reset", '[data-jog="1,0,0"]', "#btn-traj-run", "#btn-suction-start",
+                "#btn-capture", "#img-file"):
         assert page.is_disabled(sel), sel
     assert "read-only" in page.get_attribute('[data-jog="1,0,0"]', "title")
     assert page.is_enabled("#btn-abort")
     # it still sees the live state
     page.wait_for_function("document.getElementById('conn').dataset.health === 'ok'", timeout=10000)
+    (ARTIFACTS / "second-browser-event-log.txt").write_text(page.inner_text("#log"))
     assert state(page) == state(operator)
     shots(page, "read-only")
     ctx.close()

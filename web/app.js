@@ -22,6 +22,7 @@ const GATES = {
   jog: { states: ["READY"], lease: true, why: "needs READY (home first; not during a run)" },
   run: { states: ["READY"], lease: true, why: "needs READY (home first; not during a run)" },
   replay: { states: null, lease: true },
+  image: { states: null, lease: true }, // upload / capture / calibrate need the lease (server rule)
   plan: { states: null, lease: false },
 };
 
@@ -74,7 +75,20 @@ class Console {
 
   // ---- log + errors --------------------------------------------------------------------
   log(level, message, { kind = "", t_s = null } = {}) {
+    const list = $("log");
+    // Repeats of the same warning (e.g. loop overruns on a busy machine) fold into one row.
+    const top = list.firstElementChild;
+    const nowMs = performance.now();
+    if (top && kind && level !== "error" && top.dataset.kind === kind && top.dataset.level === level && nowMs - Number(top.dataset.at) < 10000) {
+      const n = Number(top.dataset.count || 1) + 1;
+      top.dataset.count = String(n);
+      top.dataset.at = String(nowMs);
+      top.children[2].textContent = `${message}  (×${n})`;
+      return;
+    }
     const li = document.createElement("li");
+    li.dataset.kind = kind;
+    li.dataset.at = String(nowMs);
     li.dataset.level = level;
     const now = new Date();
     const ts = now.toLocaleTimeString([], { hour12: false }) + "." + String(now.getMilliseconds()).padStart(3, "0");
@@ -84,7 +98,6 @@ class Console {
     li.children[1].textContent = level;
     li.children[2].textContent = kind ? `${message}` : message;
     if (kind) li.children[2].title = kind;
-    const list = $("log");
     list.prepend(li);
     while (list.children.length > 400) list.lastChild.remove();
   }
@@ -101,6 +114,9 @@ class Console {
   banner(text, level = "error", ms = 10000) {
     const b = $("banner");
     b.textContent = text;
+    const close = button("×", "banner-close", () => { b.hidden = true; });
+    close.setAttribute("aria-label", "Dismiss message");
+    b.append(close);
     b.dataset.level = level;
     b.hidden = false;
     clearTimeout(this.bannerTimer);
@@ -441,7 +457,7 @@ async function boot() {
   if (!token) { showGate(""); return; }
   const app = new Console();
   window.vertip = app; // for debugging from the devtools console (and the browser tests)
-  app.api = new Api({ token, name: `browser ${navigator.platform || ""}`.trim() });
+  app.api = new Api({ token, name: `browser on ${navigator.platform || "unknown"}` });
   app.api.onUnauthorized = (e) => {
     forgetToken();
     showGate(`The server refused the token: ${e.text}`);

@@ -119,7 +119,8 @@ export class EndoscopeView {
       g.fillStyle = "#c9d3de";
       g.font = "14px system-ui, sans-serif";
       g.textAlign = "center";
-      g.fillText("Drop an endoscope image here, choose a file, or capture the simulated camera", w / 2, h / 2);
+      g.fillText("Drop an endoscope image here,", w / 2, h / 2 - 10);
+      g.fillText("choose a file, or capture the simulated camera", w / 2, h / 2 + 12);
       return;
     }
     const L = this.layout();

@@ -78,6 +78,8 @@ export function initSuction(app) {
   drop.addEventListener("drop", (e) => {
     e.preventDefault(); drop.classList.remove("over");
     const f = e.dataTransfer && e.dataTransfer.files[0];
+    const r = app.why("image");
+    if (r) { app.banner(`Cannot load an image: ${r}`, "warning"); return; }
     if (f) upload(f);
   });
 
@@ -112,8 +114,9 @@ export function initSuction(app) {
     });
     const n = view.calib.length;
     const btn = $("btn-calib-solve");
-    btn.disabled = n < 4 || !S.imageId;
-    btn.title = !S.imageId ? "load or capture an image first" : n < 4 ? `needs at least 4 points (have ${n})` : "";
+    const lease = app.why("image");
+    btn.disabled = !!lease || n < 4 || !S.imageId;
+    btn.title = lease ? `Compute calibration: ${lease}` : !S.imageId ? "load or capture an image first" : n < 4 ? `needs at least 4 points (have ${n})` : "";
     $("btn-calib-undo").disabled = !n;
   }
   async function solveCalibration(pixels, rcm) {
@@ -216,13 +219,20 @@ export function initSuction(app) {
   $("btn-resume-2").addEventListener("click", resume);
 
   function gates() {
+    const img = app.why("image");
+    app.gate($("btn-capture"), "image");
+    const fileLabel = $("img-file").parentElement;
+    $("img-file").disabled = !!img;
+    fileLabel.classList.toggle("disabled", !!img);
+    fileLabel.title = img ? `Choose image: ${img}` : "";
+    $("calib-file").disabled = !!img;
     const noPlan = !S.imageId ? "load or capture an image, then pick a region" : !S.planId ? "pick a region to plan a path first" : null;
     const r = app.gate($("btn-suction-start"), "run", app.why("run") || noPlan);
     app.gate($("btn-pause"), "pause"); app.gate($("btn-resume"), "resume");
     app.gate($("btn-pause-2"), "pause"); app.gate($("btn-resume-2"), "resume");
     $("suction-why").textContent = r ? `Start suction: ${r}` : "";
   }
-  app.on("gates", gates);
+  app.on("gates", () => { gates(); renderCalib(); });
   gates();
   renderCalib();
 
