@@ -55,6 +55,8 @@ class ControlLoop:
         self.io = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vertip-io")
         self.controller = pipeline.make_controller("closed")
         self.run: RunState | None = None
+        self.run_infos: dict[str, dict[str, Any]] = {}
+        self._ended: list[RunState] = []
         self.runs: collections.OrderedDict[str, RunState] = collections.OrderedDict()
         self.recorder: Recorder | None = None
         self._closing: list[tuple[Recorder, dict[str, Any]]] = []
@@ -84,7 +86,8 @@ class ControlLoop:
         self.snapshot: dict[str, Any] = {"state": self.state.value, "tick": 0}
         self.publishers: list[Callable[[str, dict[str, Any]], None]] = []  # called on the event loop
         self.tick_listeners: list[Callable[[dict[str, Any]], None]] = []  # called on the device thread
-        self._task: asyncio.Task | None = None
+        self._task: asyncio.Future | None = None
+        self._aloop: asyncio.AbstractEventLoop | None = None
         self._stop = False
         self._prev_start: float | None = None
 
@@ -104,17 +107,21 @@ class ControlLoop:
 
     # ---------------------------------------------------------------- lifecycle
     async def start(self) -> None:
+        """Open the devices, then run the paced loop on the device thread (the asyncio task
+        supervises it). Pacing on that thread keeps the tick timing independent of how busy the
+        event loop is with HTTP and WebSocket work; results come back via call_soon_threadsafe."""
         loop = asyncio.get_running_loop()
         await loop.run_in_executor(self.io, self._open_devices)
-        self._task = asyncio.create_task(self._pace(), name="vertip-control-loop")
+        self._aloop = loop
+        self._task = asyncio.ensure_future(loop.run_in_executor(self.io, self._pace_thread))
 
     async def stop(self) -> None:
         self._stop = True
         if self._task is not None:
             try:
-                await asyncio.wait_for(self._task, 2.0)
+                await asyncio.wait_for(asyncio.shield(self._task), 5.0)
             except (asyncio.TimeoutError, asyncio.CancelledError):
-                self._task.cancel()
+                pass
         loop = asyncio.get_running_loop()
         await loop.run_in_executor(self.io, self._shutdown)
         self.io.shutdown(wait=True)
@@ -145,17 +152,25 @@ class ControlLoop:
                 errors.append(f"{type(d).__name__}.close: {exc}")
         self.shutdown_errors = errors
 
-    async def _pace(self) -> None:
-        loop = asyncio.get_running_loop()
+    def _publish(self, text: str, tick: dict[str, Any]) -> None:
+        for pub in list(self.publishers):
+            try:
+                pub(text, tick)
+            except Exception:
+                pass
+
+    def _pace_thread(self) -> None:
+        """Absolute-deadline pacing: tick k starts at t0 + k*period; late ticks are counted as
+        missed and skipped, never bunched up to catch up."""
         period = self.cfg.period_s
         deadline = self.clock()
         while not self._stop:
             now = self.clock()
             if deadline - now > 0:
-                await asyncio.sleep(deadline - now)
+                time.sleep(deadline - now)
             start = self.clock()
             late = start - deadline
-            if late > period:  # skipped whole periods: count them, do not try to catch up
+            if late > period:
                 n = int(late // period)
                 self.missed_ticks += n
                 deadline += n * period
@@ -163,16 +178,15 @@ class ControlLoop:
                 self.periods_ms.append((start - self._prev_start) * 1e3)
             self._prev_start = start
             try:
-                text, tick = await loop.run_in_executor(self.io, self.tick_sync, start)
+                text, tick = self.tick_sync(start)
             except Exception as exc:  # a bug in a tick must not kill the loop: fault and go on
                 self._enter_fault("internal", f"tick failed: {type(exc).__name__}: {exc}")
                 text, tick = None, None
-            if text is not None:
-                for pub in list(self.publishers):
-                    try:
-                        pub(text, tick)
-                    except Exception:
-                        pass
+            if text is not None and self._aloop is not None:
+                try:
+                    self._aloop.call_soon_threadsafe(self._publish, text, tick)
+                except RuntimeError:  # event loop closed during shutdown
+                    return
             deadline += period
 
     # ---------------------------------------------------------------- one tick
@@ -198,7 +212,7 @@ class ControlLoop:
         tick = self._tick_record(now, desired, out, compute_ms, overrun)
         self._record(tick)
         text = dumps(self._telemetry(tick))
-        self.snapshot = self._status_core(now)
+        self._publish_snapshot(now)
         for fn in self.tick_listeners:
             try:
                 fn(tick)
@@ -291,8 +305,7 @@ class ControlLoop:
                 if p.request == R.ABORT:  # submit -> applied, measured when it takes effect
                     self.abort_latency_ms.append((self.clock() - p.t_submit) * 1e3)
                     self.abort_ticks.append(self.tick_n - p.tick_submit)  # 1 = the next tick
-                snap = self._status_core(now)
-                self.snapshot = snap  # a GET right after this POST returns must already see it
+                snap = self._publish_snapshot(now)  # a GET right after this POST must already see it
                 if not p.future.done():
                     p.future.set_result(snap)
             except Exception as exc:
@@ -430,6 +443,7 @@ class ControlLoop:
             return
         run.result = run.compute_result()
         run.status = status
+        self._ended.append(run)
         self._event("info" if status == "done" else "warning", "run_end", f"run {run.run_id} {status}: {why}")
         self._set_pump_safe(False)
         if self.recorder is not None:  # closed after this tick's record is written (nothing lost)
@@ -662,6 +676,22 @@ class ControlLoop:
             "recording_id": None if self.recorder is None else self.recorder.id,
             "health_issue": self.health_issue,
         }
+
+    def _publish_snapshot(self, now: float) -> dict[str, Any]:
+        """Status and run infos as one consistent picture (a run reads 'done' only once the
+        state is READY again)."""
+        snap = self._status_core(now)
+        for run in [self.run, *self._ended]:
+            if run is not None:
+                self.run_infos[run.run_id] = run.info()
+        self._ended.clear()
+        while len(self.run_infos) > 50:
+            self.run_infos.pop(next(iter(self.run_infos)))
+        self.snapshot = snap
+        return snap
+
+    def run_info(self, run_id: str) -> dict[str, Any] | None:
+        return self.run_infos.get(run_id)
 
     def loop_stats(self) -> dict[str, Any]:
         p = np.asarray(self.periods_ms, float)

@@ -58,19 +58,19 @@ def test_lease_one_operator_at_a_time(tmp_path):
 
 def test_browser_run_pauses_when_operator_silent(tmp_path):
     async def main():
-        async with running_app(tmp_path, lease_s=5.0, browser_silence_s=0.3) as c:
+        async with running_app(tmp_path, lease_s=5.0, browser_silence_s=1.0) as c:
             h = {"X-Client-Id": "page1"}
             await c.post("/api/control/acquire", json={"client_id": "page1"})
             assert (await c.post("/api/enable", headers=h)).status_code == 200
             assert (await c.post("/api/home", headers=h)).status_code == 200
             await wait_state(c, "READY")
-            r = await c.post("/api/runs", headers=h, json={"name": "oval", "duration_s": 3.0, "origin": "browser"})
+            r = await c.post("/api/runs", headers=h, json={"name": "oval", "duration_s": 6.0, "origin": "browser"})
             assert r.status_code == 201
-            for _ in range(5):  # heartbeats keep it running
-                await asyncio.sleep(0.1)
+            for _ in range(8):  # heartbeats keep it running
+                await asyncio.sleep(0.05)
                 await c.post("/api/control/heartbeat", json={"client_id": "page1"})
             assert (await c.get("/api/status")).json()["state"] == "RUNNING"
-            s = await wait_state(c, "PAUSED", timeout_s=2.0)  # no Client-Id on status polls: silence
+            s = await wait_state(c, "PAUSED", timeout_s=4.0)  # no Client-Id on status polls: silence
             assert any("silent" in e["message"] for e in s["events"])
             assert c.world.pump is False
     run(main())

@@ -83,12 +83,12 @@ async def start_run(body: RunRequest, c: AppContext = Depends(ctx), client_id: s
 
 @router.get("/runs")
 async def list_runs(c: AppContext = Depends(ctx)):
-    return {"runs": [r.info() for r in reversed(list(c.loop.runs.values()))]}
+    return {"runs": list(reversed(list(c.loop.run_infos.values())))}
 
 
 @router.get("/runs/{run_id}")
 async def get_run(run_id: str, c: AppContext = Depends(ctx)):
-    run = c.loop.runs.get(run_id)
-    if run is None:
+    info = c.loop.run_info(run_id)
+    if info is None:
         raise NotFound(f"no run {run_id!r}; GET /api/runs lists them")
-    return run.info()
+    return info

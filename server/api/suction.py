@@ -136,7 +136,7 @@ async def capture(c: AppContext = Depends(ctx), _=Depends(require_control)):
     cam = getattr(rig, "endoscope", None)
     if cam is None:
         raise DeviceError("this rig has no endoscope camera: upload an image instead")
-    frame = await asyncio.get_running_loop().run_in_executor(c.loop.io, cam.latest)
+    frame = await _in_executor(c, cam.latest)  # the device thread is busy pacing the loop
     if frame is None:
         raise DeviceError("the endoscope has not delivered a frame yet; retry in a second")
     calib = getattr(rig, "endoscope_homography", None)

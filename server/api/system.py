@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Request, Response
 
 from vertip.core.errors import InvalidInputError
 from vertip.core.ik import ik_vertical
 from vertip.server.deps import AppContext, ctx, require_control, require_token
 from vertip.server.models import AbortRequest, ControlRequest, Empty, JogRequest
-from vertip.server.recording import software_version
+from vertip.server.recording import dumps, software_version
 from vertip.server.states import Request as Req
 
 public = APIRouter(tags=["system"])
@@ -29,9 +29,21 @@ def full_status(c: AppContext, snap: dict | None = None) -> dict:
     return snap
 
 
+_cache: dict[int, tuple[tuple, bytes]] = {}
+
+
 @router.get("/status")
 async def status(c: AppContext = Depends(ctx)):
-    return full_status(c)
+    """Serialised at most once per tick and without FastAPI's generic encoder: 100 polls a
+    second must not steal GIL time from the control tick."""
+    key = id(c)
+    holder = c.lease.holder()
+    version = (id(c.loop.snapshot), None if holder is None else holder["client_id"])
+    hit = _cache.get(key)
+    if hit is None or hit[0] != version:  # new tick, an applied request, or a new lease holder
+        hit = (version, dumps(full_status(c)).encode())
+        _cache[key] = hit
+    return Response(hit[1], media_type="application/json")
 
 
 async def _do(c: AppContext, req: Req, payload=None) -> dict:
