@@ -86,7 +86,7 @@ def workspace_points(geometry: RobotGeometry, n_planes: int = 24, n_ring: int = 
 
 
 class Scene:
-    def __init__(self, geometry: RobotGeometry, *, host: str = "127.0.0.1", port: int = 0, max_hz: float = 30.0,
+    def __init__(self, geometry: RobotGeometry, *, host: str = "127.0.0.1", port: int = 0, max_hz: float = 20.0,
                  camera_to_rcm: np.ndarray | None = None):
         import contextlib
         import io

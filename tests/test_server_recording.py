@@ -93,3 +93,19 @@ def test_replay_and_report_endpoints(tmp_path):
             assert (await c.post(f"/api/replays/{pid}/control", json={"action": "jump"})).status_code == 422
             assert (await c.post("/api/replays", json={"recording_id": "nope.jsonl"})).status_code == 404
     asyncio.run(main())
+
+
+def test_shipped_demo_recording_reports_and_loads(capsys):
+    from pathlib import Path
+
+    from vertip.server.cli import main
+
+    demo = sorted((Path(__file__).resolve().parent.parent / "recordings").glob("demo-*.jsonl"))
+    assert demo, "a demo recording must ship in recordings/"
+    rec = read_recording(demo[0])
+    assert rec.complete and not rec.truncated and len(rec.ticks) > 100
+    assert main(["report", str(demo[0]), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["result"]["table"]["norm_mm"] < 10.0
+    assert main(["replay", str(demo[0]), "--speed", "100", "--no-viser"]) == 0
+    assert "played" in capsys.readouterr().out

@@ -1,0 +1,40 @@
+"""The viser scene follows the loop without blocking it, and offers nothing that moves the robot."""
+import asyncio
+
+import numpy as np
+
+from fakes import ready, running_app
+from vertip.core.config import DEFAULT_GEOMETRY
+from vertip.core.kinematics import forward
+from vertip.server.scene import backbone, tube_faces, tube_mesh, workspace_points, RING
+
+
+def test_backbone_ends_at_forward_kinematics_tips():
+    psi = np.array([0.6, 0.4, 1.1, 0.4 + np.pi])
+    pts, frames = backbone(DEFAULT_GEOMETRY, psi, 12.0)
+    pose = forward(DEFAULT_GEOMETRY, psi, 12.0)
+    assert np.allclose(pts[-1], pose.tip_mm) and np.allclose(frames[-1], pose.tip_rotation)
+    v = tube_mesh(pts, frames, 4.5)
+    assert v.shape == (len(pts) * RING, 3)
+    assert np.allclose(np.linalg.norm(v[:RING] - pts[0], axis=1), 4.5)
+    f = tube_faces(len(pts))
+    assert f.max() < len(v) and f.shape[1] == 3
+    ws = workspace_points(DEFAULT_GEOMETRY)
+    assert ws.dtype == np.float32 and len(ws) > 100
+
+
+def test_scene_updates_live_and_has_no_controls(tmp_path):
+    async def main():
+        async with running_app(tmp_path, viser=True, viser_port=0) as c:
+            s = (await c.get("/api/status")).json()
+            assert s["viser_url"].startswith("http://127.0.0.1:")
+            scene = c.app.state.ctx.scene
+            await ready(c)
+            await c.post("/api/runs", json={"name": "oval", "duration_s": 0.5})
+            v0 = np.array(scene.tube.vertices)
+            await asyncio.sleep(0.4)
+            assert scene.updates > 3
+            assert not np.allclose(np.array(scene.tube.vertices), v0)
+            assert len(scene.trace) > 2 and scene.planned_h is not None
+            assert not scene.server.gui._gui_input_handle_from_uuid  # no GUI inputs: nothing in viser moves the robot
+    asyncio.run(main())
