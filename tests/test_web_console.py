@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
@@ -159,8 +160,11 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     page.wait_for_function("document.getElementById('conn').dataset.health === 'ok'", timeout=10000)
     assert "You have control" in page.text_content("#control")
     # the 3-D scene is embedded from the URL the server reports
-    src = page.get_attribute("#scene", "src") or ""
-    assert console.viser_url and src.startswith(console.viser_url)
+    # (from the other loopback name, so Chromium renders it in its own process)
+    src = urlsplit(page.get_attribute("#scene", "src") or "")
+    viser = urlsplit(console.viser_url or "")
+    assert viser.port and src.port == viser.port and src.hostname in ("localhost", "127.0.0.1")
+    assert src.hostname != urlsplit(page.url).hostname
     # the loop rate is measured from the stream (20 Hz nominal; allow a loaded CI machine)
     page.wait_for_function("parseFloat(document.getElementById('rate').textContent) > 5", timeout=10000)
     # ABORT is always visible and enabled
@@ -311,6 +315,15 @@ def test_trajectory_run_shows_table_i(operator, console, shots):
     ensure_ready(page)
     page.click("#tab-trajectory")
     page.wait_for_function("document.getElementById('traj-name').options.length > 1")
+    # a custom CSV (x, y in mm; z from the work plane) previews as "custom"
+    csv = "x_mm,y_mm\n" + "\n".join(f"{20 * np.cos(a):.2f},{20 * np.sin(a):.2f}" for a in np.linspace(0, 2 * np.pi, 40))
+    page.set_input_files("#traj-csv", files=[{"name": "circle.csv", "mimeType": "text/csv", "buffer": csv.encode()}])
+    assert page.eval_on_selector("#traj-name", "e => e.value") == "custom"
+    page.fill("#traj-duration", "8")
+    page.click("#btn-traj-preview")
+    page.wait_for_function("document.getElementById('traj-report').textContent.startsWith('custom')", timeout=10000)
+    assert page.evaluate("window.vertip.trajectory.preview.n_points") > 2
+    shots(page, "preview-csv")
     page.select_option("#traj-name", "oval")
     page.fill("#traj-duration", "3")
     page.fill("#traj-trials", "1")
@@ -346,6 +359,10 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     page.wait_for_selector("#rec-body tr", timeout=10000)
     row = page.locator(f'#rec-body tr[data-id="{rec_id}"]') if rec_id else page.locator("#rec-body tr").first
     assert row.count() == 1
+    with page.expect_download() as dl:
+        row.locator('[data-act="download"]').click()
+    first = json.loads(open(dl.value.path()).readline())
+    assert first["type"] == "header" and "schema" in first  # the .jsonl recording itself
     row.locator('[data-act="report"]').click()
     page.wait_for_selector("#report-table tbody tr", timeout=30000)
     shots(page, "report")
@@ -358,7 +375,7 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     assert int(page.get_attribute("#chart-err", "data-samples") or 0) > n0
     shots(page, "replaying")
     page.check("#scene-on")  # the replay drives the 3-D view too
-    page.wait_for_function(f"(document.getElementById('scene').src || '').startsWith({console.viser_url!r})")
+    page.wait_for_function(f"(document.getElementById('scene').src || '').includes(':{urlsplit(console.viser_url).port}/')")
     page.wait_for_timeout(1500)
     shots(page, "replaying-3d")
     page.click("#btn-replay-play")  # pause

@@ -281,6 +281,13 @@ class Console {
     frame.hidden = false;
     if (!url) return;
     const u = new URL(url, window.location.href);
+    // Load the scene from a different *site* than this page (127.0.0.1 <-> localhost are the
+    // same machine): Chromium then renders it in its own process, so the scene's heavy
+    // start-up and WebGL never stall this page's heartbeat, charts or ABORT key.
+    const here = window.location.hostname;
+    if (u.hostname === here && (here === "127.0.0.1" || here === "localhost")) {
+      u.hostname = here === "127.0.0.1" ? "localhost" : "127.0.0.1";
+    }
     // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it.
     if (!u.searchParams.has("initialCameraPosition")) {
       u.searchParams.set("initialCameraPosition", "0.23,-0.30,0.03");
@@ -367,6 +374,15 @@ class Console {
     $("rate").title = `Loop rate measured from the telemetry; server loop ${loop ? `${loop.rate_hz} Hz nominal, period p50 ${fmtNum(loop.period_ms_p50, 1)} ms, overruns ${loop.overruns}, missed ticks ${loop.missed_ticks}` : "unknown"}; ticks dropped for this browser: ${this.dropped || 0}`;
     const t = this.tick;
     $("tip").textContent = t && t.tip_mm ? `tip ${fmtVec(t.tip_mm)} mm` : "tip —";
+    if (t) {
+      const deg = t.degraded || "ok";
+      const tr = $("track");
+      tr.dataset.level = deg;
+      tr.textContent = !t.degraded ? "tracking —" : deg === "ok" ? "tracking ok" : deg === "hold" ? "tracking: HOLD (markers stale)" : deg === "pause" ? "tracking lost: run paused" : `tracking: ${deg}`;
+      const pump = $("pump");
+      pump.dataset.on = String(!!t.pump_on);
+      pump.textContent = t.pump_on ? "PUMP ON" : "pump off";
+    }
     if (t) {
       $("err-now").textContent = fmtNum(t.error_mm, 2) + " mm";
       $("theta-now").textContent = fmtNum(t.theta_deg, 2) + "°";
