@@ -348,7 +348,7 @@ def test_trajectory_run_shows_table_i(operator, console, shots):
         assert h in heads
     wait_state(page, "READY", 10000)
     shots(page, "table-i")
-    page.evaluate(f"window.__lastRecording = {info['recording_id']!r}")
+    page.evaluate(f"window.__lastRecording = {info['recording_id']!r}; window.__lastTable = {[float(c) for c in cells]!r}")
 
 
 def test_replay_recording_drives_charts_and_report(operator, console, shots):
@@ -365,6 +365,10 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     assert first["type"] == "header" and "schema" in first  # the .jsonl recording itself
     row.locator('[data-act="report"]').click()
     page.wait_for_selector("#report-table tbody tr", timeout=30000)
+    if rec_id:  # the recomputed report of the run recorded above equals its live Table I
+        cells = [float(c) for c in page.locator("#report-table tbody tr").first.locator("td").all_text_contents()]
+        live = page.evaluate("window.__lastTable")
+        assert cells == pytest.approx(live, abs=2e-4)
     shots(page, "report")
     page.select_option("#replay-speed", "0.5")  # slow enough to pause and seek before it ends
     row.locator('[data-act="replay"]').click()

@@ -79,7 +79,9 @@ class Console {
     // Repeats of the same warning (e.g. loop overruns on a busy machine) fold into one row.
     const top = list.firstElementChild;
     const nowMs = performance.now();
-    if (top && kind && level !== "error" && top.dataset.kind === kind && top.dataset.level === level && nowMs - Number(top.dataset.at) < 10000) {
+    const shape = message.replace(/[-+]?\d+(\.\d+)?/g, "#"); // same message up to its numbers
+    if (top && kind && level !== "error" && top.dataset.kind === kind && top.dataset.level === level &&
+        top.dataset.shape === shape && nowMs - Number(top.dataset.at) < 10000) {
       const n = Number(top.dataset.count || 1) + 1;
       top.dataset.count = String(n);
       top.dataset.at = String(nowMs);
@@ -88,6 +90,7 @@ class Console {
     }
     const li = document.createElement("li");
     li.dataset.kind = kind;
+    li.dataset.shape = shape;
     li.dataset.at = String(nowMs);
     li.dataset.level = level;
     const now = new Date();

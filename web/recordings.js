@@ -18,7 +18,7 @@ export function initRecordings(app) {
       const tr = h("tr", { "data-id": rec.id },
         h("td", { class: "mono" }, rec.name || rec.id),
         h("td", {}, fmtBytes(rec.size_bytes)),
-        h("td", {}, fmtTime(rec.modified)),
+        h("td", {}, fmtTime(rec.modified_utc ?? rec.modified)),
         h("td", { class: "act" },
           h("button", { class: "btn small", type: "button", "data-act": "report", onclick: () => report(rec) }, "Report"),
           " ",
@@ -43,14 +43,28 @@ export function initRecordings(app) {
     if (!r) return;
     $("report").hidden = false;
     $("report-name").textContent = rec.name || rec.id;
-    $("report-meta").textContent = `${r.n_ticks} ticks, ${r.n_events} events${r.truncated ? " · TRUNCATED (the file ends mid-run; read up to the last complete tick)" : ""}`;
+    const run = r.run || {};
+    $("report-meta").textContent = [
+      run.kind ? `${run.kind} ${run.name || ""}` : null,
+      run.loop ? `${run.loop} loop` : null,
+      Number.isFinite(r.duration_s) ? `${fmtNum(r.duration_s, 1)} s` : null,
+      `${r.n_ticks} ticks, ${r.n_events} events`,
+      r.truncated ? "TRUNCATED: the file ends mid-run; read up to the last complete tick" : (r.complete === false ? "incomplete" : null),
+    ].filter(Boolean).join(" · ");
+    $("report-meta").dataset.truncated = String(!!r.truncated);
     const tb = $("report-table").tBodies[0];
     tb.textContent = "";
-    const runs = r.runs || [];
-    if (!runs.length) tb.append(h("tr", {}, h("td", { colspan: "6" }, "no completed trajectory run in this recording")));
-    for (const run of runs) {
-      const t = run.table || {};
-      tb.append(h("tr", {}, h("th", { scope: "row" }, `${run.name}${run.trials ? ` (N=${run.trials})` : ""}`),
+    // rows: one per run (list form) or the run of this file with its per-trial rows
+    const rows = [];
+    for (const x of r.runs || []) rows.push([`${x.name}${x.trials ? ` (N=${x.trials})` : ""}`, x.table || {}]);
+    if (r.result && r.result.table) {
+      const n = r.result.n_trials || run.trials || 1;
+      rows.push([`${run.name || "run"} (N=${n})`, r.result.table]);
+      if (n > 1) (r.result.per_trial || []).forEach((t, i) => rows.push([`  trial ${i + 1}`, t]));
+    }
+    if (!rows.length) tb.append(h("tr", {}, h("td", { colspan: "6" }, "no tracked trajectory samples in this recording")));
+    for (const [label, t] of rows) {
+      tb.append(h("tr", {}, h("th", { scope: "row" }, label),
         ...["x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg"].map((k) => h("td", {}, fmtNum(t[k], 4)))));
     }
   }
