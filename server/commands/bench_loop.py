@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 TOKEN = "bench-loop-token"
+_HEAD = re.compile(r'\{"type":"tick","replay":false,"tick":(\d+),"t_s":[^,]+,"wall_s":([0-9.eE+-]+)')
 
 
 def add_arguments(p) -> None:
@@ -103,9 +104,15 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                         except asyncio.TimeoutError:
                             continue
                         t_recv = time.time()
-                        m = json.loads(raw)
-                        if m.get("type") != "tick" or m.get("replay"):
-                            continue
+                        if i != 0:  # light clients: read tick and wall_s from the message head only
+                            h = _HEAD.match(raw)
+                            if h is None:
+                                continue
+                            m = {"tick": int(h.group(1)), "wall_s": float(h.group(2))}
+                        else:
+                            m = json.loads(raw)
+                            if m.get("type") != "tick" or m.get("replay"):
+                                continue
                         lat_ms.append((t_recv - m["wall_s"]) * 1e3)
                         if last is not None and m["tick"] > last + 1:
                             gaps[0] += m["tick"] - last - 1
@@ -186,6 +193,8 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
             "period_ms": {"p50": _pct(periods, 50), "p99": _pct(periods, 99),
                           "max": round(max(periods), 3) if periods else None},
             "period_error_ms": {"p99": _pct(err, 99), "max": round(float(err.max()), 3) if err.size else None},
+            "server_loop_stats": {k: st1.get(k) for k in ("period_ms_p50", "period_ms_p99", "period_err_ms_p99",
+                                                          "period_ms_max", "compute_ms_p50", "compute_ms_p99")},
             "missed_ticks": st1["missed_ticks"] - st0["missed_ticks"],
             "overruns": st1["overruns"] - st0["overruns"],
             "compute_ms": {"p50": _pct(compute, 50), "p99": _pct(compute, 99),
