@@ -159,6 +159,8 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     assert page.text_content("#mode").strip() == "simulator"
     page.wait_for_function("document.getElementById('conn').dataset.health === 'ok'", timeout=10000)
     assert "You have control" in page.text_content("#control")
+    # the lease heartbeat runs in a worker (keeps going when the tab is in the background)
+    page.wait_for_function("performance.now() - (window.vertip.lastWorkerBeat || -1e9) < 1000", timeout=5000)
     # the 3-D scene is embedded from the URL the server reports
     # (from the other loopback name, so Chromium renders it in its own process)
     src = urlsplit(page.get_attribute("#scene", "src") or "")

@@ -211,11 +211,15 @@ class Console {
     this.setControl(null);
   }
 
-  /** Keep the lease alive: over the socket every 250 ms, or REST when the socket is down. */
+  /** Keep the lease alive: over the socket every 250 ms from the page, and over REST from a
+   *  worker (not throttled when the tab is hidden); REST from the page if workers fail. */
   heartbeat() {
+    this.syncBeatWorker();
     if (!this.haveControl) return;
     const msg = { type: "heartbeat", client_id: this.api.client };
-    if (this.telemetry && this.telemetry.send(msg)) {
+    const sent = this.telemetry && this.telemetry.send(msg);
+    if (this.beatWorker && this.workerAlive()) return;
+    if (sent) {
       this.wsBeats = (this.wsBeats || 0) + 1;
       if (this.wsBeats % 4) return; // REST every ~1 s as well: renews even if WS beats are ignored
     }
@@ -227,6 +231,35 @@ class Console {
         if (e instanceof ApiError && e.status === 409) { this.setControl(e.body.holder || null); this.log("warning", e.text, { kind: "lease" }); }
       })
       .finally(() => { this.beatInFlight = false; });
+  }
+
+  workerAlive() { return performance.now() - (this.lastWorkerBeat || 0) < 1500 || !this.workerStarted || performance.now() - this.workerStarted < 1500; }
+
+  syncBeatWorker() {
+    if (typeof Worker === "undefined") return;
+    if (!this.beatWorker) {
+      try {
+        this.beatWorker = new Worker(new URL("./heartbeat-worker.js", import.meta.url));
+      } catch { this.beatWorker = null; return; }
+      this.beatWorker.onmessage = (e) => {
+        const m = e.data;
+        if (!m || m.type !== "beat") return;
+        this.lastWorkerBeat = performance.now();
+        if (m.status === 409 || (m.status === 200 && m.body && m.body.renewed === false)) {
+          if (this.haveControl) this.log("warning", m.body && m.body.detail ? m.body.detail : "control lease lost", { kind: "lease" });
+          this.setControl((m.body && m.body.holder) || null);
+        }
+      };
+    }
+    const want = this.haveControl;
+    if (want && !this.workerStarted) {
+      this.workerStarted = performance.now();
+      this.beatWorker.postMessage({ type: "start", url: new URL("/api/control/heartbeat", window.location.href).toString(),
+        headers: { ...this.api.headers(), "Content-Type": "application/json" }, client_id: this.api.client, interval_ms: 250 });
+    } else if (!want && this.workerStarted) {
+      this.workerStarted = 0;
+      this.beatWorker.postMessage({ type: "stop" });
+    }
   }
 
   async pollStatus() {
