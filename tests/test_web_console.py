@@ -304,12 +304,41 @@ def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, cons
     assert n1 - n0 >= 10, "charts must keep receiving samples at the loop rate"
     assert int(page.get_attribute("#chart-err", "data-draws")) > 0
     shots(page, "suction-running")
+    page.click("#btn-pause")
+    wait_state(page, "PAUSED", 5000)
+    assert page.get_attribute("#pump", "data-on") == "false"  # paused: pump off
+    shots(page, "suction-paused")
+    page.click("#btn-resume")
+    wait_state(page, "RUNNING", 5000)
+    page.focus("#flow")  # Escape aborts even while typing in a field
     page.keyboard.press("Escape")
     wait_state(page, ["PAUSED", "READY"], 3000)
     latency_ms = page.evaluate("window.vertip.stateAt - window.vertip.abortAt")  # key press -> state shown
     assert 0 < latency_ms < 1000
     assert "ABORT" in page.text_content("#log")
     shots(page, "escape-aborted")
+
+
+def test_charts_coalesce_bursts_into_one_draw_per_frame(operator):
+    """A burst of samples (a stalled tab catching up) costs one redraw, not one per sample."""
+    r = operator.evaluate("""async () => {
+      const { StripChart } = await import("/static/chart.js");
+      const canvas = document.createElement("canvas");
+      canvas.style.cssText = "width: 400px; height: 100px";
+      document.body.append(canvas);
+      const c = new StripChart(canvas, { series: [{ label: "t", color: "#000" }], band: { lo: 0, hi: 1 } });
+      return await new Promise((done) => {
+        requestAnimationFrame(() => {
+          const d0 = c.drawn, n0 = c.samples, t0 = c.ring.lastT() || 0;
+          for (let i = 1; i <= 20000; i++) c.push(t0 + i * 0.01, [1 + Math.sin(i / 50)]);
+          requestAnimationFrame(() => requestAnimationFrame(() =>
+            done({draws: c.drawn - d0, samples: c.samples - n0, len: c.ring.length, cap: c.ring.capacity})));
+        });
+      });
+    }""")
+    assert r["samples"] == 20000
+    assert 1 <= r["draws"] <= 3
+    assert r["len"] == r["cap"] < 20000  # bounded ring: the oldest samples were overwritten
 
 
 def test_trajectory_run_shows_table_i(operator, console, shots):
@@ -401,6 +430,8 @@ def test_second_browser_is_read_only_and_told_who_holds_control(browser, console
     # this viewer keeps the 3-D view off: a second software-WebGL scene would starve this small CI machine
     ctx.add_init_script("localStorage.setItem('vertip.scene', 'off')")
     page = ctx.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(console.url)
     page.wait_for_function(f"{STATE} !== 'UNKNOWN'", timeout=20000)
     page.wait_for_function("document.getElementById('control').dataset.readonly === 'true' && "
@@ -413,9 +444,12 @@ def test_second_browser_is_read_only_and_told_who_holds_control(browser, console
     assert "read-only" in page.get_attribute('[data-jog="1,0,0"]', "title")
     assert page.is_enabled("#btn-abort")
     # it still sees the live state
-    page.wait_for_function("document.getElementById('conn').dataset.health === 'ok'", timeout=10000)
     (ARTIFACTS / "second-browser-event-log.txt").write_text(page.inner_text("#log"))
+    n0 = page.evaluate("window.vertip.tick ? window.vertip.tick.tick : 0")
+    page.wait_for_function(f"window.vertip.tick && window.vertip.tick.tick > {n0} + 5", timeout=10000)
+    assert page.get_attribute("#conn", "data-health") in ("ok", "stale")
     assert state(page) == state(operator)
     shots(page, "read-only")
+    assert not errors, errors
     ctx.close()
     assert operator.evaluate("window.vertip.haveControl")
