@@ -171,7 +171,8 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     page.wait_for_function("parseFloat(document.getElementById('rate').textContent) > 5", timeout=10000)
     # ABORT is always visible and enabled
     assert page.is_visible("#btn-abort") and page.is_enabled("#btn-abort")
-    page.wait_for_timeout(1500)  # let the scene draw the robot
+    page.wait_for_selector("#scene-msg", state="hidden", timeout=15000)  # the iframe loaded
+    page.wait_for_timeout(2500)  # and software WebGL drew the robot
     shots(page, "loaded")
     # the 3-D view can be switched off (it renders in software here): later steps run without it
     page.uncheck("#scene-on")
