@@ -93,6 +93,11 @@ def make_rig(config: ServerConfig):
                               "p_rcm = H @ p_cam) so the tracker can map markers into the RCM frame")
         rig = make_hardware_rig(load_hardware_config(config.hardware, config.geometry), config.geometry)
         rig.camera_to_rcm = _load_camera_to_rcm(config.camera_calibration)
+        if config.cable_calibration:  # explicit only: a calibration is never restored silently
+            from vertip.drivers.zeroing import apply_calibration, load_calibration
+
+            cal = load_calibration(config.cable_calibration)
+            rig.after_open = lambda: apply_calibration(rig.actuators, cal)
         return rig
     from vertip.drivers.sim import make_sim_rig
     return make_sim_rig(config.geometry, scenario=config.scenario, seed=config.seed, camera_fps=config.camera_fps)

@@ -24,6 +24,7 @@ class ServerConfig:
     seed: int = 0
     hardware: str | None = None  # path of a hardware TOML; None = simulator
     camera_calibration: str | None = None  # hardware: JSON {"camera_to_rcm": 4x4}
+    cable_calibration: str | None = None  # hardware: pretension zero file (drivers/zeroing.py), applied explicitly
     viser: bool = True
     viser_port: int = 0  # 0 = any free port (read back with get_port())
     lease_s: float = 3.0  # control lease lapses after this silence

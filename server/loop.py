@@ -132,6 +132,13 @@ class ControlLoop:
                 d.open()
             except Exception as exc:  # keep serving: the page must show why
                 self._enter_fault("device", f"{type(d).__name__}.open failed: {exc}")
+                return
+        hook = getattr(self.rig, "after_open", None)  # e.g. apply an explicit cable calibration
+        if hook is not None:
+            try:
+                hook()
+            except Exception as exc:
+                self._enter_fault("device", f"after-open step failed: {type(exc).__name__}: {exc}")
 
     def _shutdown(self) -> None:
         if self.run is not None:
@@ -271,11 +278,14 @@ class ControlLoop:
                 except Exception:
                     pass
         s = self.slide_state
-        if s is not None and s.status == "alarm":
-            issue = f"slide alarm: {s.alarm}"
-            self.health_issue = self.health_issue or issue
-            if self.state != State.FAULT:
-                self._enter_fault("slide", issue)
+        # GRBL powers up locked in alarm until homed: that is "home me", not a fault. An alarm
+        # once homed (limit switch...) or well into homing (homing failed) is one. It does not
+        # block reset: reset is what clears it (soft reset + unlock), then the slide re-homes.
+        homing_failed = self.state == State.HOMING and now - self._homing_started > 0.5
+        if s is not None and s.status == "alarm" and (self.homed or s.homed or homing_failed) \
+                and self.state != State.FAULT:
+            self._enter_fault("slide", f"slide alarm: {s.alarm}")
+            self.homed = False
         if now - self._last_frame_at > self.cfg.camera_stale_s:
             issue = f"camera: no new frame for {now - self._last_frame_at:.2f} s"
             self.health_issue = self.health_issue or issue

@@ -22,6 +22,8 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hardware", default=None, metavar="FILE", help="run the real rig described by this TOML")
     p.add_argument("--camera-calibration", default=None, metavar="FILE",
                    help="hardware: JSON {\"camera_to_rcm\": 4x4} camera pose in the RCM frame")
+    p.add_argument("--cable-calibration", default=None, metavar="FILE",
+                   help="hardware: pretension zero calibration to apply at start (see `vertip calibrate`)")
     p.add_argument("--no-viser", action="store_true", help="do not start the 3-D scene server")
     p.add_argument("--viser-port", type=int, default=0, help="viser port (0 = any free port)")
 
@@ -29,7 +31,8 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
     return ServerConfig(host=args.host, port=args.port, token=args.token, rate_hz=args.rate_hz,
                         recordings_dir=Path(args.recordings), scenario=args.scenario, seed=args.seed,
-                        hardware=args.hardware, camera_calibration=args.camera_calibration, viser=not args.no_viser, viser_port=args.viser_port).with_token()
+                        hardware=args.hardware, camera_calibration=args.camera_calibration,
+                        cable_calibration=args.cable_calibration, viser=not args.no_viser, viser_port=args.viser_port).with_token()
 
 
 def register(subparsers) -> None:
