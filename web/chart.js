@@ -133,7 +133,8 @@ export class StripChart {
     for (let s = 0; s <= this.o.windowS; s += 5) {
       const x = Math.round(padL + pw - (s / this.o.windowS) * pw) + 0.5;
       g.beginPath(); g.moveTo(x, padT); g.lineTo(x, padT + ph); g.stroke();
-      g.fillText(s === 0 ? "now" : `−${s} s`, x, padT + ph + 3);
+      g.textAlign = s === 0 ? "right" : s === this.o.windowS ? "left" : "center";
+      g.fillText(s === 0 ? "now" : `−${s} s`, s === 0 ? x + 1 : x, padT + ph + 3);
     }
     // series
     g.save();
