@@ -48,7 +48,7 @@ class ControllerConfig:
     lambda_: float = 0.5
     kp: float | tuple[float, ...] = 0.1  # paper law, per tick at reference_rate_hz (per-axis allowed: 4 values)
     kz: float = 0.1  # paper law slide loop, per tick
-    k_task: float = 0.35  # improved law, per tick
+    k_task: float = 0.4  # improved law, per tick
     reference_rate_hz: float = 20.0
     lead_s: float | None = None  # feed-forward lead along ref_vel; None: 0 (paper), one tick (improved)
     lag_inversion: bool | None = None  # invert the nominal body lag (deadbeat on the model); None: improved only
@@ -58,7 +58,7 @@ class ControllerConfig:
     max_correction_rad: float = 0.4  # anti-windup bound per segment on |du|
     max_slide_correction_mm: float = 15.0
     damping: float = 1e-3
-    tangent_bias_tau_s: float = 1.0  # improved law: low-pass of (marker tangent - config tangent)
+    tangent_bias_tau_s: float = 0.6  # improved law: low-pass of (marker tangent - config tangent)
     adapt: bool = True  # improved law: online model correction (RLS of u_true ~ M u_cmd_lagged + b)
     adapt_forgetting: float = 0.998
     adapt_prior: float = 50.0  # prior confidence in M = I, b = 0 (larger = slower start)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -92,8 +93,13 @@ class PlantState:
     tip_rotation: np.ndarray  # (3, 3)
     tip_angle_deg: float
     markers_mm: dict[str, np.ndarray]
-    backbone_mm: np.ndarray  # (k, 3) sampled centreline incl. nozzle, for rendering
     q_actual_mm: np.ndarray  # (n_cables,) quantised cable positions the servos hold
+    geometry: RobotGeometry | None = None  # the plant's true geometry (for the backbone)
+
+    @cached_property
+    def backbone_mm(self) -> np.ndarray:
+        """(k, 3) sampled centreline incl. nozzle, for rendering (computed on first use)."""
+        return backbone_points(self.geometry, self.psi_true, self.h_true_mm)
 
 
 class Plant(Protocol):
@@ -189,7 +195,7 @@ class PcPlant:
         }
         return PlantState(t_s=self._t, psi_true=psi, h_true_mm=h, seg_tips_mm=tips, tip_rotation=r,
                           tip_angle_deg=float(pose.tip_angle_deg), markers_mm=markers,
-                          backbone_mm=backbone_points(g, psi, h), q_actual_mm=self._q_servo.copy())
+                          q_actual_mm=self._q_servo.copy(), geometry=g)
 
     # ---- public -------------------------------------------------------------------------
     def reset(self, q_mm: np.ndarray | None = None, h_mm: float = 0.0) -> PlantState:

@@ -48,6 +48,14 @@ def tip_angle_from_markers_deg(p1_mm: np.ndarray, p2_mm: np.ndarray) -> float:
     return float(np.degrees(math.atan2(math.hypot(d[0], d[1]), d[2])))
 
 
+def _median(x: np.ndarray) -> float:
+    """Median via partition (np.median's NaN checks cost more than the sort on small blobs)."""
+    n = x.size
+    k = n // 2
+    p = np.partition(x, (k - 1, k) if n % 2 == 0 else k)
+    return float(0.5 * (p[k - 1] + p[k])) if n % 2 == 0 else float(p[k])
+
+
 def _check_h(h: np.ndarray) -> np.ndarray:
     h = np.asarray(h, dtype=float)
     if h.shape != (4, 4) or not np.all(np.isfinite(h)):
@@ -104,12 +112,12 @@ class MarkerTracker:
         if int(ok.sum()) < self.min_depth_px:
             return None
         z = z[ok].astype(float)
-        d0 = float(np.median(z)) + 0.7 * spec.radius_mm
+        d0 = _median(z) + 0.7 * spec.radius_mm
         r_px = k.fx * spec.radius_mm / d0
         du = uu[ok] + bx + x0 - uv[0]
         dv = vv[ok] + by + y0 - uv[1]
         s2 = np.minimum((du * du + dv * dv) / (r_px * r_px), 1.0)
-        d = float(np.median(z + spec.radius_mm * np.sqrt(1.0 - s2)))
+        d = _median(z + spec.radius_mm * np.sqrt(1.0 - s2))
         return np.array([d * (uv[0] - k.cx) / k.fx, d * (uv[1] - k.cy) / k.fy, d])
 
     # ---- public -------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from vertip.core.errors import InvalidInputError
 from vertip.core.plant import PcPlant, Plant, PlantState
 from vertip.core.types import MARKERS
 
-MAX_STEP_S = 0.01
+MAX_STEP_S = 0.025  # the lag is integrated exactly; only hysteresis sees the step
 SNAPSHOTS_KEPT = 64
 
 
