@@ -286,6 +286,37 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     shots(page, "plan-polygon")
 
 
+def test_calibrate_by_clicking_where_the_jogged_tip_stands(operator, console, shots):
+    """Calibration workflow: move the tip to four spots, click where it stands in the image each time."""
+    from vertip.core.suction.scenes import make_scene
+
+    page = operator
+    ensure_ready(page)
+    page.click("#tab-suction")
+    ok, png = cv2.imencode(".png", cv2.cvtColor(make_scene(3, (640, 480)).image_rgb, cv2.COLOR_RGB2BGR))
+    page.set_input_files("#img-file", files=[{"name": "scene3.png", "mimeType": "image/png", "buffer": png.tobytes()}])
+    page.wait_for_function("document.getElementById('img-info').textContent.includes('scene3.png')", timeout=20000)
+    page.check('input[name="endo-mode"][value="calibrate"]')
+    client = {"X-Client-Id": page.evaluate("window.vertip.api.client")}  # the operator's own lease
+    for x, y in ((-12.0, -9.0), (12.0, -9.0), (12.0, 9.0), (-12.0, 9.0), (0.0, 2.0)):
+        r = console.api("POST", "/api/jog", json={"target_mm": [x, y, 160.0], "speed_mm_s": 20}, headers=client)
+        assert r.status_code == 200, r.text
+        page.wait_for_function(f"Math.hypot(window.vertip.tick.tip_mm[0] - {x}, window.vertip.tick.tip_mm[1] - {y}) < 1.5",
+                               timeout=15000)
+        settle(page)
+        tx, ty = page.evaluate("window.vertip.tick.tip_mm.slice(0, 2)")
+        click_image_px(page, 320 + 8 * tx, 240 - 8 * ty)  # the image shows the surface at 8 px/mm
+    assert page.locator("#calib-list li").count() == 5
+    assert page.is_enabled("#btn-calib-solve")
+    shots(page, "five-points")
+    page.click("#btn-calib-solve")
+    page.wait_for_function("document.getElementById('calib-status').textContent.includes('reprojection error')",
+                           timeout=10000)
+    err_px = float(page.text_content("#calib-status").split("reprojection error")[1].split("px")[0])
+    assert err_px < 3.0  # the tip moved while clicking by at most tracking noise
+    shots(page, "calibrated")
+
+
 def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, console, shots):
     page = operator
     ensure_ready(page)
