@@ -174,6 +174,13 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     page.wait_for_selector("#scene-msg", state="hidden", timeout=15000)  # the iframe loaded
     page.wait_for_timeout(2500)  # and software WebGL drew the robot
     shots(page, "loaded")
+    # Esc aborts even right after clicking into the 3-D view (the page takes keyboard focus back)
+    box = page.locator("#scene").bounding_box()
+    page.mouse.click(box["x"] + 60, box["y"] + box["height"] - 40)
+    page.wait_for_function("document.activeElement && document.activeElement.id === 'main'", timeout=3000)
+    before = page.evaluate("window.vertip.abortAt || 0")
+    page.keyboard.press("Escape")
+    page.wait_for_function(f"(window.vertip.abortAt || 0) > {before}", timeout=3000)
     # the 3-D view can be switched off (it renders in software here): later steps run without it
     page.uncheck("#scene-on")
     assert page.get_attribute("#scene", "src") is None

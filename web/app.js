@@ -550,6 +550,14 @@ async function boot() {
   window.addEventListener("keydown", (e) => {
     if (e.key === "Escape") { e.preventDefault(); app.abort("Esc key"); }
   }, { capture: true });
+  // Keys typed inside the 3-D iframe never reach this page: take keyboard focus back as soon
+  // as the scene grabs it (mouse orbit/zoom in the scene do not need focus), so Esc always aborts.
+  window.addEventListener("blur", () => setTimeout(() => {
+    if (document.activeElement === $("scene")) {
+      $("main").focus({ preventScroll: true });
+      app.log("info", "keyboard focus kept on the console so Esc still aborts (mouse works in the 3-D view)", { kind: "focus" });
+    }
+  }, 0));
   app.on("gates", () => app.renderHint());
 
   app.telemetry = new Telemetry(app.api, {
