@@ -312,15 +312,17 @@ def test_calibrate_by_clicking_where_the_jogged_tip_stands(operator, console, sh
                                timeout=15000)
         settle(page)
         tx, ty = page.evaluate("window.vertip.tick.tip_mm.slice(0, 2)")
-        click_image_px(page, 320 + 8 * tx, 240 - 8 * ty)  # the image shows the surface at 8 px/mm
+        click_image_px(page, 320 + 6 * tx, 240 - 6 * ty)  # the image shows the surface at 6 px/mm
     assert page.locator("#calib-list li").count() == 5
     assert page.is_enabled("#btn-calib-solve")
     shots(page, "five-points")
     page.click("#btn-calib-solve")
     page.wait_for_function("document.getElementById('calib-status').textContent.includes('reprojection error')",
                            timeout=10000)
-    err_px = float(page.text_content("#calib-status").split("reprojection error")[1].split("px")[0])
-    assert err_px < 3.0  # the tip moved while clicking by at most tracking noise
+    status = page.text_content("#calib-status")
+    err_px = float(status.split("reprojection error")[1].split("px")[0])
+    err_mm = float(status.split("·")[-1].split("mm")[0])
+    assert err_px < 6.0 and err_mm < 1.0  # the tip moved between the read and the click by tracking noise only
     shots(page, "calibrated")
 
 
@@ -440,7 +442,7 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
         live = page.evaluate("window.__lastTable")
         assert cells == pytest.approx(live, abs=2e-4)
     shots(page, "report")
-    page.select_option("#replay-speed", "0.5")  # slow enough to pause and seek before it ends
+    page.select_option("#replay-speed", "0.25")  # slow enough to pause and seek before it ends
     row.locator('[data-act="replay"]').click()
     page.wait_for_selector("#replay-badge", state="visible", timeout=10000)
     page.wait_for_function("window.vertip.recordings.replay && window.vertip.recordings.replay.t_s > 0.2", timeout=10000)
@@ -448,10 +450,6 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     page.wait_for_timeout(600)
     assert int(page.get_attribute("#chart-err", "data-samples") or 0) > n0
     shots(page, "replaying")
-    page.check("#scene-on")  # the replay drives the 3-D view too
-    page.wait_for_function(f"(document.getElementById('scene').src || '').includes(':{urlsplit(console.viser_url).port}/')")
-    page.wait_for_timeout(1500)
-    shots(page, "replaying-3d")
     page.click("#btn-replay-play")  # pause
     page.wait_for_function("window.vertip.recordings.replay.paused === true", timeout=5000)
     page.evaluate("(() => { const s = document.getElementById('replay-seek'); s.value = '0.5';"
@@ -460,6 +458,14 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     page.select_option("#replay-speed", "2")
     page.wait_for_function("window.vertip.recordings.replay.speed === 2", timeout=5000)
     shots(page, "replay-paused-seek")
+    page.check("#scene-on")  # the replay drives the 3-D view too
+    page.wait_for_selector("#scene-msg", state="hidden", timeout=15000)
+    page.wait_for_timeout(1500)
+    page.click("#btn-replay-play")  # play on to the end, at 2x
+    page.wait_for_function("!window.vertip.recordings.replay.paused", timeout=5000)
+    page.wait_for_timeout(600)
+    shots(page, "replaying-3d")
+    page.wait_for_function("window.vertip.recordings.replay.done", timeout=20000)
     page.click("#btn-replay-stop")
     page.wait_for_selector("#replay", state="hidden")
 

@@ -9,7 +9,6 @@ import { initJog } from "./jog.js";
 import { fmtNum, fmtVec } from "./util.js";
 
 const $ = (id) => document.getElementById(id);
-const STATES_CONTROL = ["DISABLED", "ENABLED", "HOMING", "READY", "RUNNING", "PAUSED", "FAULT"];
 
 /** What each gated action needs: the states that allow it and whether it needs the lease. */
 const GATES = {
@@ -47,13 +46,13 @@ class Console {
   on(ev, fn) { (this.listeners[ev] ||= []).push(fn); }
   emit(ev, data) { for (const fn of this.listeners[ev] || []) fn(data); }
 
-  /** null when allowed, otherwise the reason shown next to / on the control. */
   /** The reason without the "now STATE" suffix (for the compact hint line). */
   whyShort(action) {
     const r = this.why(action);
     return r ? r.replace(/ — now [A-Z]+$/, "") : r;
   }
 
+  /** null when allowed, otherwise the reason shown on (tooltip) and next to the control. */
   why(action) {
     const g = GATES[action];
     if (!g) return null;
@@ -65,7 +64,7 @@ class Console {
     return null;
   }
 
-  /** Apply a gate to a button: disabled + tooltip + inline text in `whyEl` (optional). */
+  /** Apply a gate to a button: disabled with the reason as its tooltip; returns the reason. */
   gate(btn, action, extraReason = null) {
     const r = extraReason || this.why(action);
     btn.disabled = !!r;
@@ -99,7 +98,7 @@ class Console {
     li.children[0].textContent = ts;
     li.children[0].title = t_s != null ? `robot time ${Number(t_s).toFixed(2)} s` : "browser time";
     li.children[1].textContent = level;
-    li.children[2].textContent = kind ? `${message}` : message;
+    li.children[2].textContent = message;
     if (kind) li.children[2].title = kind;
     list.prepend(li);
     while (list.children.length > 400) list.lastChild.remove();
@@ -159,6 +158,7 @@ class Console {
       this.log(mine ? "info" : "warning", mine ? "this browser holds control" :
         (holder ? `read-only: control is held by ${holderName(holder)}` : "control released"), { kind: "lease" });
     }
+    if (holder && !mine) this.wantControl = false; // someone else has it now: only an explicit "Take control"
     if (changed) { this.renderControl(); this.refreshGates(); }
     // Our lease lapsed (e.g. the tab stalled) and nobody else took it: take it back.
     if (!holder && this.wantControl && !this.acquiring) this.acquireControl(false);
@@ -233,7 +233,11 @@ class Console {
       .finally(() => { this.beatInFlight = false; });
   }
 
-  workerAlive() { return performance.now() - (this.lastWorkerBeat || 0) < 1500 || !this.workerStarted || performance.now() - this.workerStarted < 1500; }
+  /** The worker was started and is answering (or only just started). */
+  workerAlive() {
+    const now = performance.now();
+    return !!this.workerStarted && (now - this.workerStarted < 1500 || now - (this.lastWorkerBeat || 0) < 1500);
+  }
 
   syncBeatWorker() {
     if (typeof Worker === "undefined") return;
@@ -293,7 +297,7 @@ class Console {
   }
 
   setScene(url) {
-    const frame = $("scene"), msg = $("scene-msg");
+    const msg = $("scene-msg");
     if (!url) {
       if (this.status && "viser_url" in this.status) msg.textContent = "The 3-D scene is not running on this server (started without viser).";
       return;
