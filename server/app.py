@@ -132,6 +132,14 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
                 loop.tick_listeners.append(context.pool.on_tick)
             except Exception as exc:
                 loop.events.append({"t_s": 0.0, "level": "warning", "kind": "pool", "message": f"no sim pool: {exc}"})
+        if config.control_nice is not None:  # the event loop serves telemetry: just below the control thread
+            try:
+                import os
+                import threading
+
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(config.control_nice) // 2)
+            except (OSError, AttributeError):
+                pass
         await loop.start()
         try:
             yield

@@ -40,6 +40,7 @@ class ServerConfig:
     telemetry_queue: int = 8
     geometry: RobotGeometry = field(default_factory=lambda: DEFAULT_GEOMETRY)
     camera_fps: float = 20.0
+    control_nice: int | None = -10  # nice of the control thread (needs the permission; None: leave it)
     planner_process: bool = True  # suction planning in a child process (off: a thread, e.g. in tests)
 
     def __post_init__(self) -> None:

@@ -166,10 +166,25 @@ class ControlLoop:
             except Exception:
                 pass
 
+    def _raise_priority(self) -> None:
+        """Best effort: a higher CPU priority (lower nice) for this thread only, as control
+        loops usually get; without the permission it stays as it is."""
+        if self.cfg.control_nice is None:
+            return
+        try:
+            import os
+            import threading
+
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(self.cfg.control_nice))
+            self.priority = int(self.cfg.control_nice)
+        except (OSError, AttributeError, ValueError):
+            self.priority = None
+
     def _pace_thread(self) -> None:
         """Absolute-deadline pacing: tick k starts at t0 + k*period; late ticks are counted as
         missed and skipped, never bunched up to catch up."""
         period = self.cfg.period_s
+        self._raise_priority()
         deadline = self.clock()
         while not self._stop:
             now = self.clock()

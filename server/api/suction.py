@@ -57,6 +57,16 @@ def store(c: AppContext) -> Store:
     return c.suction
 
 
+def _background_priority() -> None:
+    """Planner process: background priority, so planning never competes with the loop."""
+    import os
+
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+
+
 async def run_planner(c: AppContext, fn, *args):
     """Heavy planning in a separate process (its Python never competes with the control loop
     for the GIL); falls back to the thread executor if a process cannot be started."""
@@ -67,7 +77,8 @@ async def run_planner(c: AppContext, fn, *args):
         import multiprocessing
 
         try:
-            c.planner = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            c.planner = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                               initializer=_background_priority)
         except Exception:
             c.planner = c.executor
     return await asyncio.get_running_loop().run_in_executor(c.planner, fn, *args)

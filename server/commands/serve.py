@@ -77,7 +77,12 @@ def main(args: argparse.Namespace) -> int:
     # than the default 5 ms so a waiting tick is not delayed by a busy handler.
     sys.setswitchinterval(0.001)
     try:
-        asyncio.run(serve(config))
+        try:
+            import uvloop  # optional (uvicorn[standard]): a faster event loop for HTTP/WebSocket work
+            runner = uvloop.run
+        except ImportError:
+            runner = asyncio.run
+        runner(serve(config))
     except KeyboardInterrupt:
         pass
     except OSError as exc:
