@@ -265,14 +265,14 @@ class TipController:
         pose = forward(self.geometry, u_to_psi(u), h)
         return np.concatenate([pose.tip_mm, pose.tip_rotation[..., :2, 2]], axis=-1)
 
-    def _task_jacobian(self, u: np.ndarray, h: float) -> np.ndarray:
+    def _task_jacobian(self, u: np.ndarray, h: float, u_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """dy/d(u, h) at u (forward differences) and the tangent xy of u_meas, in one batched FK."""
         eps = 1e-5
-        batch = np.vstack([u, u + eps * np.eye(4)])
-        y = self._task(batch, h)
+        y = self._task(np.vstack([u, u + eps * np.eye(4), u_meas]), h)
         j = np.zeros((5, 5))
-        j[:, :4] = ((y[1:] - y[0]) / eps).T
+        j[:, :4] = ((y[1:5] - y[0]) / eps).T
         j[2, 4] = 1.0  # d tip_z / d h
-        return j
+        return j, y[5, 3:5]
 
     # ---- main ---------------------------------------------------------------------------
     def update(self, ref_tip_mm, ref_vel_mm_s, state: TipState | None, now_s: float, dt_s: float) -> ControlOutput:
@@ -323,12 +323,11 @@ class TipController:
                 self._du = self._du + c.gain_per_dt(kp, dt_s) * e_u
                 self._dh = self._dh + float(c.gain_per_dt(c.kz, dt_s)) * float(err_mm[2])
             else:
-                t_cfg = tangent_xy_from_config(g, psi_c)
+                u_now = u_ff + self._du
+                jac, t_cfg = self._task_jacobian(u_now, h_ff + self._dh, psi_to_u(psi_c))
                 self._fuse_tangent(state, t_cfg, dt_s)
                 y = np.concatenate([tips[-1], t_cfg + self._t_bias])
                 e_y = np.concatenate([ref, [0.0, 0.0]]) - y
-                u_now = u_ff + self._du
-                jac = self._task_jacobian(u_now, h_ff + self._dh)
                 step = np.linalg.solve(jac.T @ jac + c.damping * np.eye(5), jac.T @ e_y)
                 k = float(c.gain_per_dt(c.k_task, dt_s))
                 self._du = self._du + k * step[:4]

@@ -137,11 +137,20 @@ class MarkerTracker:
                 full_hsv.append(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV))
             return full_hsv[0]
 
-        for group, names in sorted(self._groups.items(), key=lambda g: len(g[1])):
+        groups = sorted(self._groups.items(), key=lambda g: len(g[1]))
+        rois = {g: self._roi(names, w_img, h_img) for g, names in groups}
+        boxes = np.array(list(rois.values()))
+        ux0, uy0 = boxes[:, :2].min(axis=0)
+        ux1, uy1 = boxes[:, 2:].max(axis=0)
+        hsv_union = cv2.cvtColor(rgb[uy0:uy1, ux0:ux1], cv2.COLOR_RGB2HSV)  # one conversion per frame
+        if (ux1 - ux0) * (uy1 - uy0) >= w_img * h_img:
+            full_hsv.append(hsv_union)
+        for group, names in groups:
             spec = self.specs[names[0]]
-            x0, y0, x1, y1 = self._roi(names, w_img, h_img)
+            x0, y0, x1, y1 = rois[group]
             full = (x1 - x0) * (y1 - y0) >= w_img * h_img
-            found = self._find(rgb, depth, x0, y0, x1, y1, spec, len(names), k, hsv_full() if full else None)
+            hsv = hsv_full() if full else hsv_union[y0 - uy0:y1 - uy0, x0 - ux0:x1 - ux0]
+            found = self._find(rgb, depth, x0, y0, x1, y1, spec, len(names), k, hsv)
             if len(found) < len(names) and not full:  # lost: search everywhere
                 found = self._find(rgb, depth, 0, 0, w_img, h_img, spec, len(names), k, hsv_full())
             cand = [(uv, rot @ pc + trans, r) for uv, pc, r in found]
