@@ -172,7 +172,7 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     # ABORT is always visible and enabled
     assert page.is_visible("#btn-abort") and page.is_enabled("#btn-abort")
     page.wait_for_selector("#scene-msg", state="hidden", timeout=15000)  # the iframe loaded
-    page.wait_for_timeout(2500)  # and software WebGL drew the robot
+    page.wait_for_timeout(5000)  # and the scene faded in (software WebGL)
     shots(page, "loaded")
     # Esc aborts even right after clicking into the 3-D view (the page takes keyboard focus back)
     box = page.locator("#scene").bounding_box()
@@ -373,7 +373,7 @@ def test_charts_coalesce_bursts_into_one_draw_per_frame(operator):
           const d0 = c.drawn, n0 = c.samples, t0 = c.ring.lastT() || 0;
           for (let i = 1; i <= 20000; i++) c.push(t0 + i * 0.01, [1 + Math.sin(i / 50)]);
           requestAnimationFrame(() => requestAnimationFrame(() =>
-            done({draws: c.drawn - d0, samples: c.samples - n0, len: c.ring.length, cap: c.ring.capacity})));
+            (canvas.remove(), done({draws: c.drawn - d0, samples: c.samples - n0, len: c.ring.length, cap: c.ring.capacity}))));
         });
       });
     }""")
@@ -460,7 +460,7 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
     shots(page, "replay-paused-seek")
     page.check("#scene-on")  # the replay drives the 3-D view too
     page.wait_for_selector("#scene-msg", state="hidden", timeout=15000)
-    page.wait_for_timeout(1500)
+    page.wait_for_timeout(4000)  # the scene fades in
     page.click("#btn-replay-play")  # play on to the end, at 2x
     page.wait_for_function("!window.vertip.recordings.replay.paused", timeout=5000)
     page.wait_for_timeout(600)

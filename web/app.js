@@ -328,10 +328,11 @@ class Console {
     if (u.hostname === here && (here === "127.0.0.1" || here === "localhost")) {
       u.hostname = here === "127.0.0.1" ? "localhost" : "127.0.0.1";
     }
-    // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it.
+    // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it;
+    // aimed a little to the right of it so viser's panel (top right) does not hide it.
     if (!u.searchParams.has("initialCameraPosition")) {
-      u.searchParams.set("initialCameraPosition", "0.23,-0.30,0.03");
-      u.searchParams.set("initialCameraLookAt", "0,0,-0.12");
+      u.searchParams.set("initialCameraPosition", "0.26,-0.28,0.03");
+      u.searchParams.set("initialCameraLookAt", "0.032,0.024,-0.12");
       u.searchParams.set("initialCameraUp", "0,0,1");
     }
     frame.src = u.toString();
