@@ -86,8 +86,12 @@ class MarkerTracker:
             self._groups.setdefault(spec.group, []).append(name)
         self._prev_uv: dict[str, np.ndarray] = {}
         self._prev_r_px: dict[str, float] = {}
+        self._misses: dict[str, int] = {}
+        self.max_roi_misses = 3
+        self._last_blobs = 0
 
     def reset(self) -> None:
+        self._misses.clear()
         self._prev_uv.clear()
         self._prev_r_px.clear()
 
@@ -151,7 +155,9 @@ class MarkerTracker:
             full = (x1 - x0) * (y1 - y0) >= w_img * h_img
             hsv = hsv_full() if full else hsv_union[y0 - uy0:y1 - uy0, x0 - ux0:x1 - ux0]
             found = self._find(rgb, depth, x0, y0, x1, y1, spec, len(names), k, hsv)
-            if len(found) < len(names) and not full:  # lost: search everywhere
+            lost = self._last_blobs < len(names) or any(self._misses.get(n, 0) >= self.max_roi_misses for n in names)
+            # search everywhere if the colour left the ROI (not if a bead is there but partly hidden)
+            if len(found) < len(names) and not full and lost:
                 found = self._find(rgb, depth, 0, 0, w_img, h_img, spec, len(names), k, hsv_full())
             cand = [(uv, rot @ pc + trans, r) for uv, pc, r in found]
             if len(names) == 1:
@@ -163,8 +169,11 @@ class MarkerTracker:
                     uv, p, r = assign[n]
                     points[n], pixels[n] = p, uv
                     self._prev_uv[n], self._prev_r_px[n] = uv, r
-                else:
-                    self._prev_uv.pop(n, None)
+                    self._misses[n] = 0
+                else:  # keep the ROI for a few frames (brief occlusion), then search the full frame
+                    self._misses[n] = self._misses.get(n, 0) + 1
+                    if self._misses[n] > self.max_roi_misses:
+                        self._prev_uv.pop(n, None)
         return Measurement(t_s=frame.t_s, points_mm=points, pixel_uv=pixels)
 
     def _find(self, rgb, depth, x0, y0, x1, y1, spec: MarkerSpec, count: int, k: Intrinsics, hsv=None):
@@ -174,9 +183,10 @@ class MarkerTracker:
         hsv = cv2.cvtColor(roi, cv2.COLOR_RGB2HSV) if hsv is None else hsv
         mask = cv2.inRange(hsv, spec.hsv_lo, spec.hsv_hi)
         n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        self._last_blobs = int(np.sum(areas >= self.min_area_px))
         if n <= 1:
             return []
-        areas = stats[1:, cv2.CC_STAT_AREA]
         order = np.argsort(-areas)[:count] + 1
         out = []
         droi = depth[y0:y1, x0:x1]
