@@ -7,6 +7,8 @@ import { initTrajectory } from "./trajectory.js";
 import { initRecordings } from "./recordings.js";
 import { initJog } from "./jog.js";
 import { fmtNum, fmtVec } from "./util.js";
+import { holderName, leaseMethods } from "./lease.js";
+import { sceneMethods } from "./scene.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -149,122 +151,6 @@ class Console {
     this.refreshGates();
   }
 
-  setControl(holder) {
-    const mine = !!holder && holder.client_id === this.api.client;
-    const changed = mine !== this.haveControl || JSON.stringify(holder) !== JSON.stringify(this.holder);
-    this.holder = holder;
-    if (mine !== this.haveControl) {
-      this.haveControl = mine;
-      this.log(mine ? "info" : "warning", mine ? "this browser holds control" :
-        (holder ? `read-only: control is held by ${holderName(holder)}` : "control released"), { kind: "lease" });
-    }
-    if (holder && !mine) this.wantControl = false; // someone else has it now: only an explicit "Take control"
-    if (changed) { this.renderControl(); this.refreshGates(); }
-    // Our lease lapsed (e.g. the tab stalled) and nobody else took it: take it back.
-    if (!holder && this.wantControl && !this.acquiring) this.acquireControl(false);
-  }
-
-  renderControl() {
-    const el = $("control");
-    el.dataset.readonly = String(!this.haveControl);
-    el.textContent = "";
-    if (this.haveControl) {
-      el.textContent = "You have control of the robot.";
-      const rel = button("Release control", "btn small subtle", () => this.releaseControl());
-      el.append(" ", rel);
-    } else {
-      el.textContent = this.holder
-        ? `Read-only view — control is held by ${holderName(this.holder)}. You can still ABORT.`
-        : "Read-only view — nobody holds control.";
-      const take = button("Take control", "btn small", () => this.acquireControl(true));
-      take.id = "btn-take-control";
-      if (this.holder) { take.disabled = true; take.title = `held by ${holderName(this.holder)}`; }
-      el.append(" ", take);
-    }
-  }
-
-  refreshGates() { this.emit("gates"); }
-
-  async acquireControl(userAsked = false) {
-    this.acquiring = true;
-    try {
-      const r = await this.api.acquire();
-      this.wantControl = true; // from now on, a lapsed lease is re-taken automatically
-      this.setControl(r && r.holder ? r.holder : { client_id: this.api.client, name: this.api.name });
-    } catch (e) {
-      if (e instanceof ApiError && e.status === 409) {
-        this.wantControl = false; // someone else has it: never grab it back without being asked
-        this.setControl(e.body.holder || null);
-        if (userAsked) this.error(e, "Take control");
-        else this.log("warning", e.text, { kind: "lease" });
-      } else if (!(e instanceof ApiError && e.status === 401)) {
-        this.error(e, "Take control");
-      }
-    } finally {
-      this.acquiring = false;
-    }
-  }
-
-  async releaseControl() {
-    this.wantControl = false;
-    await this.call("Release control", () => this.api.release());
-    this.setControl(null);
-  }
-
-  /** Keep the lease alive: over the socket every 250 ms from the page, and over REST from a
-   *  worker (not throttled when the tab is hidden); REST from the page if workers fail. */
-  heartbeat() {
-    this.syncBeatWorker();
-    if (!this.haveControl) return;
-    const msg = { type: "heartbeat", client_id: this.api.client };
-    const sent = this.telemetry && this.telemetry.send(msg);
-    if (this.beatWorker && this.workerAlive()) return;
-    if (sent) {
-      this.wsBeats = (this.wsBeats || 0) + 1;
-      if (this.wsBeats % 4) return; // REST every ~1 s as well: renews even if WS beats are ignored
-    }
-    if (this.beatInFlight) return;
-    this.beatInFlight = true;
-    this.api.heartbeat()
-      .then((r) => { if (r && r.renewed === false) this.setControl(r.holder || null); })
-      .catch((e) => {
-        if (e instanceof ApiError && e.status === 409) { this.setControl(e.body.holder || null); this.log("warning", e.text, { kind: "lease" }); }
-      })
-      .finally(() => { this.beatInFlight = false; });
-  }
-
-  /** The worker was started and is answering (or only just started). */
-  workerAlive() {
-    const now = performance.now();
-    return !!this.workerStarted && (now - this.workerStarted < 1500 || now - (this.lastWorkerBeat || 0) < 1500);
-  }
-
-  syncBeatWorker() {
-    if (typeof Worker === "undefined") return;
-    if (!this.beatWorker) {
-      try {
-        this.beatWorker = new Worker(new URL("./heartbeat-worker.js", import.meta.url));
-      } catch { this.beatWorker = null; return; }
-      this.beatWorker.onmessage = (e) => {
-        const m = e.data;
-        if (!m || m.type !== "beat") return;
-        this.lastWorkerBeat = performance.now();
-        if (m.status === 409 || (m.status === 200 && m.body && m.body.renewed === false)) {
-          if (this.haveControl) this.log("warning", m.body && m.body.detail ? m.body.detail : "control lease lost", { kind: "lease" });
-          this.setControl((m.body && m.body.holder) || null);
-        }
-      };
-    }
-    const want = this.haveControl;
-    if (want && !this.workerStarted) {
-      this.workerStarted = performance.now();
-      this.beatWorker.postMessage({ type: "start", url: new URL("/api/control/heartbeat", window.location.href).toString(),
-        headers: { ...this.api.headers(), "Content-Type": "application/json" }, client_id: this.api.client, interval_ms: 250 });
-    } else if (!want && this.workerStarted) {
-      this.workerStarted = 0;
-      this.beatWorker.postMessage({ type: "stop" });
-    }
-  }
 
   async pollStatus() {
     try {
@@ -296,49 +182,6 @@ class Console {
     el.hidden = !f;
   }
 
-  setScene(url) {
-    const msg = $("scene-msg");
-    if (!url) {
-      if (this.status && "viser_url" in this.status) msg.textContent = "The 3-D scene is not running on this server (started without viser).";
-      return;
-    }
-    if (this.sceneUrl === url) return;
-    this.sceneUrl = url;
-    this.showScene($("scene-on").checked);
-  }
-
-  /** Load or unload the viser iframe (unloading stops its software-WebGL rendering). */
-  showScene(on) {
-    const frame = $("scene"), msg = $("scene-msg");
-    const url = this.sceneUrl;
-    if (!on) {
-      frame.removeAttribute("src");
-      frame.hidden = true;
-      msg.hidden = false;
-      msg.textContent = "3-D view is off (tick \"show\" to load it).";
-      return;
-    }
-    frame.hidden = false;
-    if (!url) return;
-    const u = new URL(url, window.location.href);
-    // Load the scene from a different *site* than this page (127.0.0.1 <-> localhost are the
-    // same machine): Chromium then renders it in its own process, so the scene's heavy
-    // start-up and WebGL never stall this page's heartbeat, charts or ABORT key.
-    const here = window.location.hostname;
-    if (u.hostname === here && (here === "127.0.0.1" || here === "localhost")) {
-      u.hostname = here === "127.0.0.1" ? "localhost" : "127.0.0.1";
-    }
-    // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it;
-    // aimed a little to the right of it so viser's panel (top right) does not hide it.
-    if (!u.searchParams.has("initialCameraPosition")) {
-      u.searchParams.set("initialCameraPosition", "0.26,-0.28,0.03");
-      u.searchParams.set("initialCameraLookAt", "0.032,0.024,-0.12");
-      u.searchParams.set("initialCameraUp", "0,0,1");
-    }
-    frame.src = u.toString();
-    frame.addEventListener("load", () => { msg.hidden = true; }, { once: true });
-    msg.textContent = `Loading the 3-D scene from ${url} …`;
-  }
 
   onMessage(m) {
     if (m.type === "hello") {
@@ -465,10 +308,8 @@ class Console {
   }
 }
 
-function holderName(h) {
-  if (!h) return "nobody";
-  return h.name && h.name !== h.client_id ? `'${h.name}' (${h.client_id})` : `client ${h.client_id}`;
-}
+Object.assign(Console.prototype, leaseMethods, sceneMethods);
+
 function button(text, cls, onclick) {
   const b = document.createElement("button");
   b.type = "button"; b.className = cls; b.textContent = text; b.addEventListener("click", onclick);
