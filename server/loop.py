@@ -601,6 +601,8 @@ class ControlLoop:
                     self._set_pump(True)
             return run.approach_ref_mm, out
         ref, vel = spec.sample(run.t_run_s)
+        if spec.pump:
+            self._set_pump(spec.pump_at(run.t_run_s))
         out = self._control(ref, vel, now, dt)
         if self.run is None:  # faulted inside control
             return ref, out

@@ -67,11 +67,16 @@ class PlanRequest(Strict):
     polygon_px: Optional[list[tuple[float, float]]] = Field(None, min_length=3, max_length=500)
     grid: Optional[tuple[int, int]] = None
     method: Literal["default", "paper"] = "default"
+    # level following is planned with these (the start request may change them: the plan is then redone)
+    flow_ml_min: float = Field(80.0, gt=0.0, le=1000.0)
+    depth_mm: float = Field(1.0, ge=0.0, le=10.0)
+    speed_mm_s: Optional[float] = Field(None, gt=0.0, le=30.0)
 
 
 class SuctionStartRequest(Strict):
     plan_id: str = Field(..., max_length=40)
-    flow_ml_min: float = Field(80.0, gt=0.0, le=1000.0)
-    depth_mm: float = Field(1.0, ge=0.0, le=10.0)
+    # None = as planned; a different value re-plans the level following before starting
+    flow_ml_min: Optional[float] = Field(None, gt=0.0, le=1000.0)
+    depth_mm: Optional[float] = Field(None, ge=0.0, le=10.0)
     speed_mm_s: Optional[float] = Field(None, gt=0.0, le=30.0)
     origin: Literal["api", "browser"] = "api"

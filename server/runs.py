@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -33,8 +33,8 @@ class RunSpec:
     origin: str = "api"  # "api" | "browser"
     client_id: str = "api"
     pump: bool = False
-    # suction: z offset (mm, added to the path's z) as a function of time in the run
-    z_offset_fn: Callable[[float], float] | None = None
+    # per waypoint: pump on while travelling the segment that arrives at it (suction transit hops: off)
+    pump_schedule: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -53,6 +53,13 @@ class RunSpec:
                 "loop": self.loop, "origin": self.origin, "n_points": int(len(self.points_mm)),
                 "points_mm": np.asarray(self.points_mm).round(4).tolist(), **self.meta}
 
+    def pump_at(self, t_run_s: float) -> bool:
+        """Whether the pump runs at ``t_run_s`` (always ``pump`` without a schedule)."""
+        if not self.pump or self.pump_schedule is None:
+            return self.pump
+        i = int(np.clip(np.searchsorted(self.t_s, t_run_s, side="right"), 1, len(self.t_s) - 1))
+        return bool(self.pump_schedule[i])
+
     def sample(self, t_run_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference position and velocity (mm, mm/s) at time ``t_run_s`` (linear interpolation)."""
         t, p = self.t_s, self.points_mm
@@ -61,8 +68,6 @@ class RunSpec:
         a = (tc - t[i]) / (t[i + 1] - t[i])
         pos = p[i] + a * (p[i + 1] - p[i])
         vel = (p[i + 1] - p[i]) / (t[i + 1] - t[i]) if t_run_s < t[-1] else np.zeros(3)
-        if self.z_offset_fn is not None:
-            pos = pos + np.array([0.0, 0.0, float(self.z_offset_fn(tc))])
         return pos, vel
 
 

@@ -37,16 +37,19 @@ def make_plan(geometry: RobotGeometry, image: dict[str, Any], body: Any) -> dict
         if min(body.grid) < 1 or max(body.grid) > 400:
             raise InvalidInputError(f"grid must be (U, V) within 1..400, got {list(body.grid)}")
         kw["grid"] = tuple(int(g) for g in body.grid)
+    if body.speed_mm_s is not None:
+        kw["max_tip_speed_mm_s"] = float(body.speed_mm_s)
     plan = plan_suction(image["rgb"], region=region, homography=hom, geometry=geometry,
                         method="paper" if body.method == "paper" else "robust",
-                        allow_uncalibrated=hom is None, initial_height_mm=INITIAL_HEIGHT_MM, **kw)
+                        allow_uncalibrated=hom is None, initial_height_mm=INITIAL_HEIGHT_MM,
+                        flow_ml_min=float(body.flow_ml_min), depth_mm=float(body.depth_mm), **kw)
     d = plan.to_dict()
     warnings = list(d.get("warnings", []))
     if hom is None:
         warnings.append("image is not calibrated to the work surface: pixel preview only; "
                         "POST /api/suction/calibration with >= 4 points before starting suction")
     d.update(area_mm2=plan.region_area_mm2, est_time_s=plan.estimated_time_s, warnings=warnings,
-             mask=np.asarray(plan.mask), _plan=plan)
+             mask=np.asarray(plan.mask), _plan=plan, _request=body)
     if plan.path_rcm_mm is not None:
         xy = np.asarray(plan.path_rcm_mm)[:, :2]
         d["region_rcm_mm"] = None
@@ -60,31 +63,32 @@ def make_plan(geometry: RobotGeometry, image: dict[str, Any], body: Any) -> dict
     return d
 
 
-def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any, client_id: str) -> RunSpec:
-    from vertip.core.suction import tip_depth_setpoint
+def needs_replan(plan_d: dict[str, Any], body: Any) -> dict[str, float]:
+    """Plan-request changes implied by a start request (flow, depth, speed differ from the plan's)."""
+    req = plan_d["_request"]
+    changes: dict[str, float] = {}
+    for name in ("flow_ml_min", "depth_mm", "speed_mm_s"):
+        v = getattr(body, name, None)
+        if v is not None and v != getattr(req, name):
+            changes[name] = float(v)
+    return changes
 
+
+def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any, client_id: str) -> RunSpec:
+    """The plan's own timed path: level-following z per point (each pool with its own clock and
+    area, lift-travel-dip between pools) and the pump off on transit hops (piece == -1)."""
     plan = plan_d["_plan"]
-    path = np.asarray(plan.robot_path_mm(), float)  # CalibrationRequiredError (422) when uncalibrated
+    path = np.asarray(plan.robot_path_mm(), float).copy()  # CalibrationRequiredError (422) when uncalibrated
     t = np.asarray(plan.path_t_s, float)
-    if body.speed_mm_s is not None and plan.tip_speed_mm_s:
-        t = t * float(plan.tip_speed_mm_s) / float(body.speed_mm_s)
+    path[:, 2] = np.asarray(plan.tip_z_setpoint_mm, float)
+    sucking = np.asarray(plan.piece) >= 0
     keep = np.concatenate([[True], np.diff(t) > 1e-6])
-    path, t = path[keep], t[keep] - t[0]
+    path, t, sucking = path[keep], t[keep] - t[0], sucking[keep]
     if len(path) < 2:
         raise InvalidInputError("the suction path has fewer than 2 distinct points; pick a larger region")
-    area = float(plan.region_area_mm2 or 0.0)
-    zp = geometry.work_plane_z_mm
-    flow, depth = float(body.flow_ml_min), float(body.depth_mm)
-
-    def z_offset(t_s: float) -> float:
-        sp = tip_depth_setpoint(work_plane_z_mm=zp, initial_height_mm=INITIAL_HEIGHT_MM, area_mm2=max(area, 1e-6),
-                                elapsed_s=max(0.0, t_s), flow_ml_min=flow, depth_mm=depth)
-        return float(sp.tip_z_mm - zp)
-
-    pts = path.copy()
-    pts[:, 2] = zp
-    return RunSpec(kind="suction", name="suction", t_s=t, points_mm=pts, duration_s=float(t[-1]), trials=1,
-                   loop="closed", origin=body.origin, client_id=client_id, pump=True, z_offset_fn=z_offset,
+    req = plan_d["_request"]
+    return RunSpec(kind="suction", name="suction", t_s=t, points_mm=path, duration_s=float(t[-1]), trials=1,
+                   loop="closed", origin=body.origin, client_id=client_id, pump=True, pump_schedule=sucking,
                    meta={"plan": {k: plan_d.get(k) for k in ("plan_id", "image_id", "area_mm2", "coverage",
                                                              "reachable_fraction", "path_length_mm", "est_time_s")},
-                         "flow_ml_min": flow, "depth_mm": depth})
+                         "flow_ml_min": float(req.flow_ml_min), "depth_mm": float(req.depth_mm)})

@@ -275,8 +275,15 @@ async def wait_state(client, state, timeout_s=5.0):
 
 
 async def ready(client):
-    assert (await client.post("/api/enable")).status_code == 200
-    assert (await client.post("/api/home")).status_code == 200
+    """Drive the console to READY from DISABLED, ENABLED or READY (e.g. after a reset)."""
+    state = (await client.get("/api/status")).json()["state"]
+    if state == "READY":
+        return await wait_state(client, "READY")
+    if state == "DISABLED":
+        r = await client.post("/api/enable")
+        assert r.status_code == 200, r.text
+    r = await client.post("/api/home")
+    assert r.status_code == 200, r.text
     return await wait_state(client, "READY")
 
 

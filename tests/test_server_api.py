@@ -186,7 +186,7 @@ def test_faults_go_to_fault_hold_safe_state_and_need_reset(tmp_path):
             ticks = [t["tick"] for t in rec.ticks]
             assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
             # servo hardware error: torque goes off
-            await ready(c) if (await c.get("/api/status")).json()["state"] != "READY" else None
+            await ready(c)
             c.world.faults.hw_error = True
             s = await wait_state(c, "FAULT")
             assert s["fault"]["kind"] == "servo" and c.world.torque is False

@@ -233,7 +233,16 @@ def _jsonable(o):
 async def start(body: SuctionStartRequest, c: AppContext = Depends(ctx), client_id: str = Depends(require_control)):
     from vertip.server.suction_adapter import make_suction_spec
     from vertip.server.states import Request as Req
-    plan_d = store(c).plan(body.plan_id)
+    from vertip.server.suction_adapter import make_plan, needs_replan
+    s = store(c)
+    plan_d = s.plan(body.plan_id)
+    changes = needs_replan(plan_d, body)
+    if changes:  # level following depends on flow, depth and speed: redo the plan with them
+        req = plan_d["_request"].model_copy(update=changes)
+        im = s.image(plan_d["image_id"])
+        new = await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, req)
+        new["plan_id"], new["image_id"] = plan_d["plan_id"], plan_d["image_id"]
+        s.plans[plan_d["plan_id"]] = plan_d = new
     spec = make_suction_spec(c.config.geometry, plan_d, body, client_id)
     snap = await c.loop.request(Req.RUN, spec)
     return {"run_id": snap["run"]["run_id"], "recording_id": snap["run"]["recording_id"], "run": snap["run"]}
