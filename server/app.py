@@ -155,7 +155,9 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
             if context.planner is not None and context.planner is not context.executor:
                 context.planner.shutdown(wait=False, cancel_futures=True)
 
+    # The schema is served under /api (token required like every other endpoint); no open /docs page.
     app = FastAPI(title="Vertip console", version=software_version(), lifespan=lifespan,
+                  docs_url=None, redoc_url=None, openapi_url=None,
                   description="Control console of the verticalised-tip soft suction robot. "
                               "Auth: 'Authorization: Bearer <token>' on every /api route except /api/health.")
     app.state.ctx = context
@@ -168,8 +170,23 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
     app.include_router(suction.router)
     app.include_router(telemetry.router)
     _mount_web(app)
+    _mount_schema(app)
     app.add_middleware(BodyLimit, max_bytes=config.max_body_bytes, upload_max_bytes=config.max_image_bytes + 65536)
     return app
+
+
+def _mount_schema(app: FastAPI) -> None:
+    from fastapi import Depends
+    from fastapi.openapi.utils import get_openapi
+
+    from vertip.server.deps import require_token
+
+    @app.get("/api/openapi.json", include_in_schema=False, dependencies=[Depends(require_token)])
+    async def openapi_schema():
+        if app.openapi_schema is None:
+            app.openapi_schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                                             routes=app.routes)
+        return app.openapi_schema
 
 
 def _mount_web(app: FastAPI) -> None:
@@ -180,7 +197,7 @@ def _mount_web(app: FastAPI) -> None:
         if index.is_file():
             return FileResponse(index, media_type="text/html")
         return HTMLResponse("<!doctype html><title>Vertip</title><h1>Vertip console</h1>"
-                            "<p>The web page is not built yet. The API is live: see <a href='/docs'>/docs</a>.</p>")
+                            "<p>The web page is not built yet. The API is live: its schema is at /api/openapi.json (token required).</p>")
 
     # /static/<path> serves web/<path> (no auth: the page shell holds no robot data)
     app.mount("/static", StaticFiles(directory=WEB_DIR, check_dir=False), name="static")

@@ -219,3 +219,14 @@ def test_camera_stop_occlusion_and_nan_command_fault(tmp_path):
             s = await wait_state(c, "FAULT")
             assert s["fault"]["kind"] == "limits"
     run(main())
+
+
+def test_suction_pump_schedule_is_off_on_transit_hops():
+    from vertip.server.runs import RunSpec
+
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    pts = np.array([[0, 0, 170.0], [5, 0, 170.0], [10, 0, 169.0], [15, 0, 170.0]])
+    spec = RunSpec(kind="suction", name="s", t_s=t, points_mm=pts, duration_s=3.0, pump=True,
+                   pump_schedule=np.array([True, True, False, True]))
+    assert spec.pump_at(0.5) and not spec.pump_at(1.5) and spec.pump_at(2.5)
+    assert RunSpec(kind="trajectory", name="t", t_s=t, points_mm=pts, duration_s=3.0).pump_at(1.5) is False

@@ -18,7 +18,8 @@ def test_token_required_everywhere_but_health_and_shell(tmp_path):
             assert (await anon.get("/")).status_code == 200
             for method, path in (("GET", "/api/status"), ("POST", "/api/enable"), ("POST", "/api/abort"),
                                  ("GET", "/api/recordings"), ("GET", "/api/trajectories"), ("POST", "/api/runs"),
-                                 ("GET", "/api/runs/r1"), ("POST", "/api/suction/capture"), ("POST", "/api/replays")):
+                                 ("GET", "/api/runs/r1"), ("POST", "/api/suction/capture"), ("POST", "/api/replays"),
+                                 ("GET", "/api/openapi.json")):
                 r = await anon.request(method, path)
                 assert r.status_code == 401, path
                 assert r.json()["error"] == "unauthorized"
@@ -27,6 +28,10 @@ def test_token_required_everywhere_but_health_and_shell(tmp_path):
             assert (await anon.get(f"/api/status?token={TOKEN}")).status_code == 200
             assert (await anon.get("/api/status", headers={"Authorization": f"Bearer {TOKEN}"})).status_code == 200
             assert (await c.get("/api/status")).json()["state"] == "DISABLED"  # 401s changed nothing
+            for open_doc in ("/docs", "/openapi.json", "/redoc"):
+                assert (await anon.get(open_doc)).status_code == 404
+            schema = (await c.get("/api/openapi.json")).json()
+            assert "/api/runs" in schema["paths"] and "/api/jog" in schema["paths"]
     run(main())
 
 

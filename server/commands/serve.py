@@ -64,7 +64,7 @@ async def serve(config: ServerConfig, *, ready=None) -> None:
         viser = app.state.ctx.viser_url
         mode = f"hardware ({config.hardware})" if config.hardware else "simulated robot and camera"
         print(f"Vertip console ({mode}) - open: {url}", flush=True)
-        print(f"  3-D scene (viser): {viser or 'off'}   API docs: http://{host}:{port}/docs   Ctrl-C to stop",
+        print(f"  3-D scene (viser): {viser or 'off'}   API schema: http://{host}:{port}/api/openapi.json (token)   Ctrl-C to stop",
               flush=True)
         if ready is not None:
             ready(url, port, viser)
