@@ -14,15 +14,30 @@ export function initJog(app) {
   const buttons = Array.from(document.querySelectorAll("[data-jog]"));
   let held = null; // {dir, el, timer}
   let inFlight = false;
+  // Steps are sent as absolute targets: from the last target while the operator keeps
+  // jogging, else from the measured tip. (A relative delta_mm is applied by the server to
+  // its commanded pose, which carries the closed-loop correction and drifts.)
+  let ref = null;
+  let refAt = 0;
+  const REF_KEEP_MS = 1500;
 
   async function step(dir) {
     if (inFlight) return;
     const r = app.why("jog");
     if (r) { stop(); return; }
     const s = Number($("jog-step").value);
+    const tip = app.tick && app.tick.tip_mm;
+    const base = ref && performance.now() - refAt < REF_KEEP_MS ? ref : tip;
+    if (!base) { app.banner("Jog: no tip position yet (waiting for telemetry)", "warning"); stop(); return; }
+    // Holding a key must not run ahead of the robot: at most ~1.5 steps between target and tip,
+    // so the tip stops close to where it is when the key is released.
+    if (base === ref && tip && Math.hypot(ref[0] - tip[0], ref[1] - tip[1], ref[2] - tip[2]) > 1.5 * s + 0.5) return;
     inFlight = true;
     try {
-      const res = await app.api.post("/api/jog", { delta_mm: dir.map((d) => d * s) }, { timeoutMs: 3000 });
+      const target = base.map((v, i) => Math.round((v + dir[i] * s) * 1000) / 1000);
+      const res = await app.api.post("/api/jog", { target_mm: target }, { timeoutMs: 3000 });
+      ref = res && Array.isArray(res.target_mm) ? res.target_mm : target;
+      refAt = performance.now();
       if (res && res.reachable === false) app.log("warning", `jog target unreachable, projected by ${fmtNum(res.projected_mm, 1)} mm`, { kind: "jog" });
       else if (res && res.projected_mm > 0.05) app.log("info", `jog target projected onto the workspace by ${fmtNum(res.projected_mm, 1)} mm`, { kind: "jog" });
     } catch (e) {
