@@ -143,6 +143,7 @@ class Console {
     const prev = this.state;
     this.state = s;
     this.stateAt = performance.now();
+    document.title = `${s} · Vertip console`; // visible in the tab strip (FAULT while elsewhere)
     this.headerDirty = true;
     if (prev !== "UNKNOWN") this.log(s === "FAULT" ? "error" : "info", `state ${prev} → ${s}`, { kind: "state" });
     if (s !== "FAULT") this.setFault(null);
