@@ -13,7 +13,7 @@ from fastapi.staticfiles import StaticFiles
 from vertip.server.auth import Lease
 from vertip.server.config import ServerConfig
 from vertip.server.deps import AppContext
-from vertip.server.errors import install_handlers
+from vertip.server.errors import SafeJSONResponse, install_handlers
 from vertip.server.loop import ControlLoop
 from vertip.server.pipeline import Pipeline, default_pipeline
 from vertip.server.recording import software_version
@@ -157,7 +157,7 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
 
     # The schema is served under /api (token required like every other endpoint); no open /docs page.
     app = FastAPI(title="Vertip console", version=software_version(), lifespan=lifespan,
-                  docs_url=None, redoc_url=None, openapi_url=None,
+                  docs_url=None, redoc_url=None, openapi_url=None, default_response_class=SafeJSONResponse,
                   description="Control console of the verticalised-tip soft suction robot. "
                               "Auth: 'Authorization: Bearer <token>' on every /api route except /api/health.")
     app.state.ctx = context

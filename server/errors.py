@@ -1,6 +1,8 @@
 """Server-side errors and the one place that maps every typed error to an HTTP answer."""
 from __future__ import annotations
 
+import json
+import math
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -74,7 +76,34 @@ def error_body(exc: Exception) -> tuple[int, dict[str, Any]]:
     return 500, {"error": "internal", "detail": f"{type(exc).__name__}: {exc}", "field": None}
 
 
+def _finite_or_none(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_or_none(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_or_none(v) for v in o]
+    return o
+
+
+class SafeJSONResponse(JSONResponse):
+    """JSON that never fails on a NaN/inf (a lost marker's Θ, an empty statistic): they become null."""
+
+    def render(self, content: Any) -> bytes:
+        try:
+            return json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode("utf-8")
+        except ValueError:
+            return json.dumps(_finite_or_none(content), ensure_ascii=False, allow_nan=False,
+                              separators=(",", ":")).encode("utf-8")
+
+
 def install_handlers(app: FastAPI) -> None:
+    @app.exception_handler(Exception)
+    async def _internal(_: Request, exc: Exception):
+        # A bug, not bad input: say so in the same JSON shape so the operator sees the reason.
+        return JSONResponse({"error": "internal", "detail": f"{type(exc).__name__}: {exc}", "field": None},
+                            status_code=500)
+
     @app.exception_handler(VertipError)
     async def _vertip(_: Request, exc: VertipError):
         code, body = error_body(exc)

@@ -430,8 +430,22 @@ class ControlLoop:
         self._set_pump(False)
         self._event("warning", "pause", f"run paused: {why}")
 
+    def reference_tip(self) -> np.ndarray:
+        """Where a relative jog or a run's approach starts: the running jog's target, else the
+        measured tip, else the model tip of the last command. Not forward(last command) first: in
+        closed loop that carries the controller's correction of the model bias, so steps based on
+        it drift by the bias."""
+        if self.jog is not None:
+            return np.asarray(self.jog["target"], float).copy()
+        ts = self.tip_state
+        if ts is not None and ts.valid and np.all(np.isfinite(ts.tip_mm)):
+            return np.asarray(ts.tip_mm, float).copy()
+        return self._commanded_tip()
+
     def _start_jog(self, payload: dict[str, Any]) -> None:
-        start = self._commanded_tip()
+        ts = self.tip_state
+        start = (np.asarray(ts.tip_mm, float).copy() if ts is not None and ts.valid
+                 and np.all(np.isfinite(ts.tip_mm)) else self._commanded_tip())
         self.jog = {"ref": start, "target": np.asarray(payload["target_mm"], float),
                     "speed": float(payload["speed_mm_s"])}
         self._reseed()
@@ -448,7 +462,7 @@ class ControlLoop:
         self.controller = self.pipe.make_controller(spec.loop)
         self._reseed()
         run = RunState(run_id=new_run_id(), spec=spec, started_wall_s=time.time())
-        run.approach_ref_mm = self._commanded_tip()
+        run.approach_ref_mm = self.reference_tip()
         header = {"config": self.cfg.to_dict(), "run": {"run_id": run.run_id, **spec.header()},
                   "calibration": {"camera_to_rcm": None if self.pipe.camera_to_rcm is None
                                   else np.asarray(self.pipe.camera_to_rcm).tolist()},

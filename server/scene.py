@@ -98,6 +98,9 @@ class Scene:
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
         self.url = f"http://{host}:{self.port}"
+        # The console page embeds this view; viser's own panel holds nothing the operator needs.
+        self.server.gui.configure_theme(control_layout="collapsible", control_width="small", show_logo=False,
+                                        show_share_button=False)
         s = self.server.scene
         self.root = s.add_frame("/rcm", wxyz=(0.0, 1.0, 0.0, 0.0), show_axes=False)  # RCM +z points down
         s.add_frame("/rcm/origin", axes_length=0.02, axes_radius=0.001)

@@ -2,9 +2,10 @@
 import asyncio
 import json
 
+import httpx
 import numpy as np
 
-from fakes import ready, running_app, wait_run, wait_state
+from fakes import TOKEN, ready, running_app, wait_run, wait_state
 from vertip.server.recording import read_recording
 
 
@@ -230,3 +231,22 @@ def test_suction_pump_schedule_is_off_on_transit_hops():
                    pump_schedule=np.array([True, True, False, True]))
     assert spec.pump_at(0.5) and not spec.pump_at(1.5) and spec.pump_at(2.5)
     assert RunSpec(kind="trajectory", name="t", t_s=t, points_mm=pts, duration_s=3.0).pump_at(1.5) is False
+
+
+def test_json_answers_survive_nan_and_internal_errors_are_json(tmp_path):
+    from vertip.server.errors import SafeJSONResponse
+
+    body = json.loads(SafeJSONResponse({"theta_deg": float("nan"), "v": [1.0, float("inf")], "ok": 2.5}).body)
+    assert body == {"theta_deg": None, "v": [1.0, None], "ok": 2.5}
+
+    async def main(tmp_path):
+        async with running_app(tmp_path) as c:
+            def boom():
+                raise RuntimeError("simulated bug")
+            c.app.add_api_route("/api/_boom", lambda: boom(), methods=["GET"])
+            anon = httpx.AsyncClient(transport=httpx.ASGITransport(app=c.app, raise_app_exceptions=False),
+                                     base_url="http://test", headers={"Authorization": f"Bearer {TOKEN}"})
+            r = await anon.get("/api/_boom")
+            assert r.status_code == 500 and r.json() == {"error": "internal", "detail": "RuntimeError: simulated bug",
+                                                         "field": None}
+    run(main(tmp_path))

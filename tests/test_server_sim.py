@@ -55,3 +55,35 @@ def test_sim_faults_end_in_fault_and_recordings_keep_every_tick(tmp_path):
                     r = await c.post("/api/reset")
                     assert r.status_code == 200, (name, r.text)
     asyncio.run(main())
+
+
+def test_relative_jog_moves_the_measured_tip_by_the_step_on_the_biased_plant(tmp_path):
+    """On the `paper` plant the model is off by mm: a +x step must still move the real tip +x."""
+    async def main():
+        app = create_app(ServerConfig(rate_hz=20, viser=False, recordings_dir=tmp_path, token=TOKEN,
+                                      planner_process=False))
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t",
+                                         headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as c:
+                await _to_ready(c)
+
+                async def settle():
+                    for _ in range(200):
+                        s = (await c.get("/api/status")).json()
+                        if not s["jogging"] and s["tracking_valid"]:
+                            return s
+                        await asyncio.sleep(0.05)
+                    raise AssertionError(f"jog never settled: {s}")
+
+                x0 = (await settle())["tip_mm"][0]
+                truth0 = app.state.ctx.loop.rig.ground_truth()["tip_mm"][0]
+                for _ in range(2):
+                    r = await c.post("/api/jog", json={"delta_mm": [5, 0, 0], "speed_mm_s": 20})
+                    assert r.status_code == 200, r.text
+                    await settle()
+                await asyncio.sleep(0.5)
+                x1 = (await settle())["tip_mm"][0]
+                truth1 = app.state.ctx.loop.rig.ground_truth()["tip_mm"][0]
+                assert abs((x1 - x0) - 10.0) < 2.0, (x0, x1)
+                assert abs((truth1 - truth0) - 10.0) < 2.0, (truth0, truth1)
+    asyncio.run(main())

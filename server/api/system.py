@@ -97,7 +97,7 @@ async def jog(body: JogRequest, c: AppContext = Depends(ctx), _=Depends(require_
             e = InvalidInputError(f"delta_mm components must be within +-20 mm per jog, got {d.tolist()}")
             e.field = "delta_mm"
             raise e
-        target = loop._commanded_tip() + d
+        target = loop.reference_tip() + d
     else:
         target = np.asarray(body.target_mm, float)
     ik = ik_vertical(loop.geometry, target, project=True)
