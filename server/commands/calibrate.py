@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from vertip.core.errors import ConfigError, InvalidInputError
+from vertip.core.errors import ConfigError, InvalidInputError, VertipError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 SIM_MAX_ERROR_MM = 2.0
@@ -430,8 +430,13 @@ def _zero(args, cfg, params, report: dict) -> int:
         bus.close()  # torque off (broadcast + confirmed per servo); idempotent
     _emit(args, "torque off")
     # Check the file the way serve will use it: a fresh bus, load, explicit apply.
-    with DynamixelCables(cfg.dynamixel, DEFAULT_GEOMETRY) as check:
-        apply_calibration(check, load_calibration(args.out))
+    try:
+        with DynamixelCables(cfg.dynamixel, DEFAULT_GEOMETRY) as check:
+            apply_calibration(check, load_calibration(args.out))
+    except VertipError as exc:
+        report["error"] = f"{args.out} written but the drivers refuse it on this rig: {exc}"
+        _refuse(report["error"])
+        return 2
     report["verified"] = True
     report["ok"] = True
     _emit(args, f"wrote {args.out} (checked: load_calibration + apply_calibration accept it on this rig)")
