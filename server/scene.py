@@ -99,8 +99,8 @@ class Scene:
         self.port = self.server.get_port()
         self.url = f"http://{host}:{self.port}"
         # The console page embeds this view; viser's own panel holds nothing the operator needs.
-        self.server.gui.configure_theme(control_layout="collapsible", control_width="small", show_logo=False,
-                                        show_share_button=False)
+        self.server.gui.configure_theme(show_logo=False, show_share_button=False)
+        self.server.gui.main_panel.minimize()
         s = self.server.scene
         self.root = s.add_frame("/rcm", wxyz=(0.0, 1.0, 0.0, 0.0), show_axes=False)  # RCM +z points down
         s.add_frame("/rcm/origin", axes_length=0.02, axes_radius=0.001)
@@ -129,6 +129,7 @@ class Scene:
         self._wake = threading.Event()
         self._stop = False
         self.period_s = 1.0 / max_hz
+        self.idle_period_s = 0.5  # redraw period while no browser has the 3-D view open
         self.updates = 0
         self._thread = threading.Thread(target=self._run, name="vertip-scene", daemon=True)
         self._thread.start()
@@ -177,9 +178,19 @@ class Scene:
                 self.draw(tick)
             except Exception:  # a bad frame must never kill the view
                 pass
-            rest = self.period_s - (time.monotonic() - t0)
+            # Nobody watching: keep the scene fresh for the next viewer at a trickle, and leave the
+            # CPU (and the GIL) to the control loop.
+            period = self.period_s if self.viewer_count() > 0 else max(self.period_s, self.idle_period_s)
+            rest = period - (time.monotonic() - t0)
             if rest > 0:
                 time.sleep(rest)
+
+    def viewer_count(self) -> int:
+        """Browsers currently connected to the viser scene."""
+        try:
+            return len(self.server.get_clients())
+        except Exception:
+            return 1  # unknown: behave as if watched
 
     def draw(self, tick: dict[str, Any]) -> None:
         g = self.geometry

@@ -30,9 +30,15 @@ def test_scene_updates_live_and_has_no_controls(tmp_path):
             assert s["viser_url"].startswith("http://127.0.0.1:")
             scene = c.app.state.ctx.scene
             await ready(c)
-            await c.post("/api/runs", json={"name": "oval", "duration_s": 0.5})
+            assert scene.viewer_count() == 0
+            n0 = scene.updates
+            await asyncio.sleep(1.0)
+            assert scene.updates - n0 <= 3  # nobody watching: a trickle, not the loop rate
+            scene.viewer_count = lambda: 1  # as if a browser had the 3-D view open
+            await asyncio.sleep(0.6)  # the idle redraw's sleep ends
+            await c.post("/api/runs", json={"name": "oval", "duration_s": 1.0})
             v0 = np.array(scene.tube.vertices)
-            await asyncio.sleep(0.4)
+            await asyncio.sleep(0.6)
             assert scene.updates > 3
             assert not np.allclose(np.array(scene.tube.vertices), v0)
             assert len(scene.trace) > 2 and scene.planned_h is not None
