@@ -122,13 +122,14 @@ class MarkerTracker:
         dv = vv[ok] + by + y0 - uv[1]
         s2 = np.minimum((du * du + dv * dv) / (r_px * r_px), 1.0)
         d = _median(z + spec.radius_mm * np.sqrt(1.0 - s2))
-        return np.array([d * (uv[0] - k.cx) / k.fx, d * (uv[1] - k.cy) / k.fy, d])
+        p = np.array([d * (uv[0] - k.cx) / k.fx, d * (uv[1] - k.cy) / k.fy, d])
+        return p if np.all(np.isfinite(p)) else None  # never hand on a non-finite point
 
     # ---- public -------------------------------------------------------------------------
     def track(self, frame: Frame) -> Measurement:
         k = self.intrinsics or frame.intrinsics
         rgb, depth = frame.color_rgb, frame.depth_mm
-        if rgb is None or rgb.ndim != 3 or depth is None:
+        if rgb is None or rgb.ndim != 3 or depth is None or not (k.fx > 0 and k.fy > 0):
             return Measurement(t_s=frame.t_s, points_mm={}, pixel_uv={})
         h_img, w_img = rgb.shape[:2]
         rot, trans = self.camera_to_rcm[:3, :3], self.camera_to_rcm[:3, 3]

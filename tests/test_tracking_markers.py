@@ -130,3 +130,18 @@ def test_estimator_ages_gating_and_nan():
     est.update(Measurement(t_s=1.05, points_mm=pts), 1.05)
     s = est.update(Measurement(t_s=1.1, points_mm=far), 1.1)
     assert np.linalg.norm(s.seg_tips_mm[0] - [0, 0, 100.0]) < 1.0 and est.rejected >= 1
+
+
+def test_tracker_never_returns_non_finite_points():
+    """Bad intrinsics (an unconfigured stream) or NaN depth give no measurement, never a NaN point."""
+    import dataclasses
+
+    rig, clock = _rig()
+    tracker = MarkerTracker(rig.true_camera_to_rcm)
+    frame = rig.camera.latest()
+    assert len(tracker.track(frame).points_mm) >= 3
+    bad_k = dataclasses.replace(frame.intrinsics, fx=0.0, fy=0.0)
+    assert MarkerTracker(rig.true_camera_to_rcm).track(dataclasses.replace(frame, intrinsics=bad_k)).points_mm == {}
+    nan_depth = dataclasses.replace(frame, depth_mm=np.full_like(frame.depth_mm, np.nan))
+    m = MarkerTracker(rig.true_camera_to_rcm).track(nan_depth)
+    assert all(np.all(np.isfinite(p)) for p in m.points_mm.values())
