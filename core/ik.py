@@ -19,7 +19,7 @@ import numpy as np
 
 from .config import RobotGeometry
 from .errors import InvalidInputError, UnreachableError
-from .kinematics import d_versine_over, sin_over, versine_over
+from .kinematics import sin_over, versine_over
 
 NEWTON_STEPS = 1  # after the polynomial seed
 
@@ -38,10 +38,16 @@ def wrap_angle(a):
     return np.where(w == -np.pi, np.pi, w)
 
 
+def _opposite_plane(phi1: np.ndarray) -> np.ndarray:
+    """phi1 + pi wrapped to (-pi, pi], for phi1 already in [-pi, pi] (eq. 24, sgn(0) taken as +1)."""
+    return np.where(phi1 > 0, phi1 - np.pi, phi1 + np.pi)
+
+
 def vertical_psi(theta, phi1) -> np.ndarray:
     """psi = (theta, phi1, theta, phi1 + pi) for the two-segment verticalised strategy."""
     theta, phi1 = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi1, float))
-    return np.stack([theta, wrap_angle(phi1), theta, wrap_angle(phi1 + np.pi)], axis=-1)
+    phi1 = wrap_angle(phi1)
+    return np.stack([theta, phi1, theta, _opposite_plane(phi1)], axis=-1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -219,7 +225,7 @@ def ik_vertical(geometry: RobotGeometry, points_mm, *, project: bool = True) -> 
     psi[..., 0] = theta
     psi[..., 1] = phi1
     psi[..., 2] = theta
-    psi[..., 3] = np.where(phi1 > 0, phi1 - np.pi, phi1 + np.pi)  # phi1 + pi wrapped to (-pi, pi]
+    psi[..., 3] = _opposite_plane(phi1)
     return IKResult(psi_rad=psi, h_mm=h, tip_mm=tip, reachable=ok, projection_mm=proj)
 
 

@@ -263,6 +263,24 @@ async def running_app(tmp_path, **overrides):
             yield client
 
 
+@_contextlib.asynccontextmanager
+async def running_sim_app(tmp_path, **overrides):
+    """The same harness on the real default simulator (make_sim_rig, `paper` plant) at 20 Hz."""
+    import httpx
+
+    from vertip.server.app import create_app
+    from vertip.server.config import ServerConfig
+
+    kw = dict(rate_hz=20, viser=False, recordings_dir=tmp_path, token=TOKEN, planner_process=False)
+    kw.update(overrides)
+    app = create_app(ServerConfig(**kw))
+    async with app.router.lifespan_context(app):
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t",
+                                     headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as client:
+            client.app = app
+            yield client
+
+
 async def wait_state(client, state, timeout_s=5.0):
     t = 0.0
     while t < timeout_s:

@@ -2,10 +2,9 @@
 import asyncio
 
 import cv2
-import httpx
 import numpy as np
 
-from fakes import TOKEN, ready, running_app, wait_run, wait_state
+from fakes import ready, running_app, running_sim_app, wait_state
 from vertip.core.suction.scenes import make_scene
 
 
@@ -67,37 +66,31 @@ def test_upload_limits_and_bad_files_store_nothing(tmp_path):
 def test_simulated_capture_plan_and_suction_run(tmp_path):
     """The real simulator: the endoscope comes calibrated; the pump runs only while sucking."""
     async def main():
-        from vertip.server.app import create_app
-        from vertip.server.config import ServerConfig
-
-        app = create_app(ServerConfig(rate_hz=20, viser=False, recordings_dir=tmp_path, token=TOKEN,
-                                      planner_process=False))
-        async with app.router.lifespan_context(app):
-            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t",
-                                         headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as c:
-                await c.post("/api/enable")
-                await c.post("/api/home")
-                r = await c.post("/api/suction/capture")
-                assert r.status_code == 201 and r.json()["calibrated"] is True
-                iid = r.json()["image_id"]
-                pool = app.state.ctx.pool
-                (u, v), = pool.hom.to_image(np.array([[22.0, 12.0]]))
-                r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [float(u), float(v)]})
-                assert r.status_code == 200, r.text
-                plan = r.json()
-                assert plan["reachable_fraction"] > 0.99 and plan["path_rcm_mm"]
-                await wait_state(c, "READY", timeout_s=20)
-                r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"], "speed_mm_s": 30})
-                assert r.status_code == 201, r.text
-                rid = r.json()["run_id"]
-                pump_seen = False
-                for _ in range(300):
-                    info = (await c.get(f"/api/runs/{rid}")).json()
-                    pump_seen |= bool((await c.get("/api/status")).json()["pump_on"])
-                    if info["state"] != "running":
-                        break
-                    await asyncio.sleep(0.05)
-                assert info["state"] == "done" and pump_seen
-                assert info["suction"]["fraction_removed"] > 0.5
-                assert (await c.get("/api/status")).json()["pump_on"] is False
+        async with running_sim_app(tmp_path) as c:
+            app = c.app
+            await c.post("/api/enable")
+            await c.post("/api/home")
+            r = await c.post("/api/suction/capture")
+            assert r.status_code == 201 and r.json()["calibrated"] is True
+            iid = r.json()["image_id"]
+            pool = app.state.ctx.pool
+            (u, v), = pool.hom.to_image(np.array([[22.0, 12.0]]))
+            r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [float(u), float(v)]})
+            assert r.status_code == 200, r.text
+            plan = r.json()
+            assert plan["reachable_fraction"] > 0.99 and plan["path_rcm_mm"]
+            await wait_state(c, "READY", timeout_s=20)
+            r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"], "speed_mm_s": 30})
+            assert r.status_code == 201, r.text
+            rid = r.json()["run_id"]
+            pump_seen = False
+            for _ in range(300):
+                info = (await c.get(f"/api/runs/{rid}")).json()
+                pump_seen |= bool((await c.get("/api/status")).json()["pump_on"])
+                if info["state"] != "running":
+                    break
+                await asyncio.sleep(0.05)
+            assert info["state"] == "done" and pump_seen
+            assert info["suction"]["fraction_removed"] > 0.5
+            assert (await c.get("/api/status")).json()["pump_on"] is False
     asyncio.run(main())

@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> dict:
     err_alg1 = np.linalg.norm(forward(g, res_alg1.psi_rad, res_alg1.h_mm).tip_mm - pts_alg1, axis=1)
     res = ik_vertical(g, pts)
     err_exact = np.linalg.norm(forward(g, res.psi_rad, res.h_mm).tip_mm - pts, axis=1)[res.reachable]
-    single_err = max(float(np.linalg.norm(forward(g, np.array(single.solve(*p))[:4], single.solve(*p)[4]).tip_mm - p))
-                     for p in pts[:200])
+    single_sol = np.array([single.solve(*p) for p in pts[:200]])
+    single_err = float(np.max(np.linalg.norm(forward(g, single_sol[:, :4], single_sol[:, 4]).tip_mm - pts[:200], axis=1)))
     alg1_us = alg1_s / len(pts_alg1) * 1e6
     exact_us = exact_s / len(pts) * 1e6
     single_us = single_s / len(sub) * 1e6

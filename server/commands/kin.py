@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
 import numpy as np
@@ -59,17 +58,17 @@ def _ik(args: argparse.Namespace) -> int:
     from vertip.core.kinematics import cables_from_config, forward
 
     target = np.array([args.x, args.y, args.z])
+    exact = ik_vertical(g, target)
+    reachable = bool(exact.reachable)
     if args.method == "exact":
-        r = ik_vertical(g, target)
-        psi, h, reachable, tip = r.psi_rad, float(r.h_mm), bool(r.reachable), r.tip_mm
+        psi, h = exact.psi_rad, float(exact.h_mm)
     else:
         from vertip.core.ik_paper import PointCloudLibrary, algorithm1
 
-        lib = PointCloudLibrary.generate(g)
-        res = algorithm1(g, lib, target[None])
+        res = algorithm1(g, PointCloudLibrary.generate(g), target[None])
         psi, h = res.psi_rad[0], float(res.h_mm[0])
-        tip = forward(g, psi, h).tip_mm
-        reachable = bool(ik_vertical(g, target).reachable)
+    pose = forward(g, psi, h)
+    tip = pose.tip_mm
     th1, ph1, th2, ph2 = (float(v) for v in psi)
     return _emit(args, {
         "theta1": th1, "phi1": ph1, "theta2": th2, "phi2": ph2, "h": h,
@@ -78,5 +77,5 @@ def _ik(args: argparse.Namespace) -> int:
         "projected_tip_mm": np.asarray(tip).round(9).tolist(),
         "error_mm": float(np.linalg.norm(np.asarray(tip) - target)),
         "method": args.method,
-        "tip_angle_deg": float(forward(g, psi, h).tip_angle_deg),
+        "tip_angle_deg": float(pose.tip_angle_deg),
     })
