@@ -112,6 +112,8 @@ class ControlLoop:
         event loop is with HTTP and WebSocket work; results come back via call_soon_threadsafe."""
         loop = asyncio.get_running_loop()
         await loop.run_in_executor(self.io, self._open_devices)
+        # Requests are served from here on: status must be complete before the first tick lands.
+        self._publish_snapshot(self.clock())
         self._aloop = loop
         self._task = asyncio.ensure_future(loop.run_in_executor(self.io, self._pace_thread))
 

@@ -250,3 +250,27 @@ def test_json_answers_survive_nan_and_internal_errors_are_json(tmp_path):
             assert r.status_code == 500 and r.json() == {"error": "internal", "detail": "RuntimeError: simulated bug",
                                                          "field": None}
     run(main(tmp_path))
+
+
+def test_status_is_complete_before_the_first_tick(tmp_path, monkeypatch):
+    import threading
+
+    import fakes
+
+    gate = threading.Event()
+    real_latest = fakes.FakeCamera.latest
+
+    def slow_latest(self):  # the first tick stalls in the frame grab, as a slow device would
+        gate.wait(5.0)
+        return real_latest(self)
+
+    monkeypatch.setattr(fakes.FakeCamera, "latest", slow_latest)
+
+    async def main():
+        async with running_app(tmp_path) as c:
+            s = (await c.get("/api/status")).json()
+            gate.set()
+            for key in ("state", "mode", "fault", "tip_mm", "pump_on", "homed", "run", "loop"):
+                assert key in s, key
+            assert s["mode"] == "sim" and s["state"] == "DISABLED"
+    run(main())
