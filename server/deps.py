@@ -24,6 +24,8 @@ class AppContext:
     viser_url: str | None = None
     pool: Any = None  # simulator blood pool (sim only)
     planner: Any = None  # process pool for suction planning (created on first plan)
+    # GET /api/status body for (snapshot object, lease holder); the snapshot is kept, not its id()
+    status_cache: tuple | None = None
 
 
 def ctx(request: Request) -> AppContext:

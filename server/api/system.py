@@ -29,21 +29,19 @@ def full_status(c: AppContext, snap: dict | None = None) -> dict:
     return snap
 
 
-_cache: dict[int, tuple[tuple, bytes]] = {}
-
-
 @router.get("/status")
 async def status(c: AppContext = Depends(ctx)):
     """Serialised at most once per tick and without FastAPI's generic encoder: 100 polls a
     second must not steal GIL time from the control tick."""
-    key = id(c)
     holder = c.lease.holder()
-    version = (id(c.loop.snapshot), None if holder is None else holder["client_id"])
-    hit = _cache.get(key)
-    if hit is None or hit[0] != version:  # new tick, an applied request, or a new lease holder
-        hit = (version, dumps(full_status(c)).encode())
-        _cache[key] = hit
-    return Response(hit[1], media_type="application/json")
+    holder_id = None if holder is None else holder["client_id"]
+    snap = c.loop.snapshot
+    hit = c.status_cache
+    # Identity of the kept snapshot object, not id(): an id can be reused once an object is freed.
+    if hit is None or hit[0] is not snap or hit[1] != holder_id:  # new tick/request, or a new holder
+        hit = (snap, holder_id, dumps(full_status(c, snap)).encode())
+        c.status_cache = hit
+    return Response(hit[2], media_type="application/json")
 
 
 async def _do(c: AppContext, req: Req, payload=None) -> dict:
