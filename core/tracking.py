@@ -56,6 +56,52 @@ def _median(x: np.ndarray) -> float:
     return float(0.5 * (p[k - 1] + p[k])) if n % 2 == 0 else float(p[k])
 
 
+def _colour_box(hsv: np.ndarray, spec: MarkerSpec, x0: int, y0: int):
+    """Threshold one colour in an HSV region at image offset (x0, y0) and crop the mask to the
+    bounding box of its pixels -> (x, y, mask) in image pixels, or None if the colour is absent."""
+    if hsv.size == 0:
+        return None
+    mask = cv2.inRange(hsv, spec.hsv_lo, spec.hsv_hi)
+    mx, my, mw, mh = cv2.boundingRect(mask)
+    if mw == 0 or mh == 0:
+        return None
+    return x0 + mx, y0 + my, mask[my:my + mh, mx:mx + mw]
+
+
+def _label_boxes(boxes: list):
+    """Connected components (8-connectivity) of several mask boxes in one pass: they are stacked
+    on one canvas with a zero row between them, so no component crosses from one box to another.
+    Per box -> (x, y, labels view, stats, centroids, ids), or None: the box's components are
+    ``ids`` in the labels view, with their rows of stats and centroids in box coordinates."""
+    present = [b for b in boxes if b is not None]
+    if not present:
+        return [None] * len(boxes)
+    width = max(m.shape[1] for _, _, m in present)
+    height = sum(m.shape[0] for _, _, m in present) + len(present) - 1
+    canvas = np.zeros((height, width), np.uint8)
+    tops, row = [], 0
+    for _, _, m in present:
+        canvas[row:row + m.shape[0], :m.shape[1]] = m
+        tops.append(row)
+        row += m.shape[0] + 1
+    _, labels, stats, cents = cv2.connectedComponentsWithStats(canvas, connectivity=8)
+    slot = np.searchsorted(np.array(tops), stats[1:, cv2.CC_STAT_TOP], side="right") - 1
+    out, j = [], 0
+    for b in boxes:
+        if b is None:
+            out.append(None)
+            continue
+        x, y, m = b
+        top = tops[j]
+        ids = np.flatnonzero(slot == j) + 1
+        st, ce = stats[ids], cents[ids]
+        st[:, cv2.CC_STAT_TOP] -= top
+        ce[:, 1] -= top
+        out.append((x, y, labels[top:top + m.shape[0], :m.shape[1]], st, ce, ids))
+        j += 1
+    return out
+
+
 def _check_h(h: np.ndarray) -> np.ndarray:
     h = np.asarray(h, dtype=float)
     if h.shape != (4, 4) or not np.all(np.isfinite(h)):
@@ -108,19 +154,18 @@ class MarkerTracker:
     def _centre(self, depth_roi: np.ndarray, labels: np.ndarray, idx: int, stat: np.ndarray, uv: np.ndarray,
                 x0: int, y0: int, spec: MarkerSpec, k: Intrinsics) -> np.ndarray | None:
         bx, by, bw, bh = stat[:4]
-        sub_l = labels[by:by + bh, bx:bx + bw] == idx
         sub_z = depth_roi[by:by + bh, bx:bx + bw]
-        vv, uu = np.nonzero(sub_l)
-        z = sub_z[vv, uu]
-        ok = np.isfinite(z) & (z > self.depth_range_mm[0]) & (z < self.depth_range_mm[1])
-        if int(ok.sum()) < self.min_depth_px:
+        lo, hi = self.depth_range_mm
+        # blob pixels with a valid depth (the comparisons are False for NaN, so no isfinite)
+        vv, uu = np.nonzero((labels[by:by + bh, bx:bx + bw] == idx) & (sub_z > lo) & (sub_z < hi))
+        if vv.size < self.min_depth_px:
             return None
-        z = z[ok].astype(float)
+        z = sub_z[vv, uu].astype(float)
         d0 = _median(z) + 0.7 * spec.radius_mm
         r_px = k.fx * spec.radius_mm / d0
-        du = uu[ok] + bx + x0 - uv[0]
-        dv = vv[ok] + by + y0 - uv[1]
-        s2 = np.minimum((du * du + dv * dv) / (r_px * r_px), 1.0)
+        du = uu - (uv[0] - bx - x0)
+        dv = vv - (uv[1] - by - y0)
+        s2 = np.minimum((du * du + dv * dv) * (1.0 / (r_px * r_px)), 1.0)
         d = _median(z + spec.radius_mm * np.sqrt(1.0 - s2))
         p = np.array([d * (uv[0] - k.cx) / k.fx, d * (uv[1] - k.cy) / k.fy, d])
         return p if np.all(np.isfinite(p)) else None  # never hand on a non-finite point
@@ -150,16 +195,24 @@ class MarkerTracker:
         hsv_union = cv2.cvtColor(rgb[uy0:uy1, ux0:ux1], cv2.COLOR_RGB2HSV)  # one conversion per frame
         if (ux1 - ux0) * (uy1 - uy0) >= w_img * h_img:
             full_hsv.append(hsv_union)
+        # one labelling pass over the boxes around every group's colour pixels (one OpenCV call:
+        # its per-call thread dispatch, not the pixels, is the cost on these small boxes)
+        boxes, fulls = [], []
         for group, names in groups:
-            spec = self.specs[names[0]]
             x0, y0, x1, y1 = rois[group]
             full = (x1 - x0) * (y1 - y0) >= w_img * h_img
             hsv = hsv_full() if full else hsv_union[y0 - uy0:y1 - uy0, x0 - ux0:x1 - ux0]
-            found = self._find(rgb, depth, x0, y0, x1, y1, spec, len(names), k, hsv)
-            lost = self._last_blobs < len(names) or any(self._misses.get(n, 0) >= self.max_roi_misses for n in names)
+            boxes.append(_colour_box(hsv, self.specs[names[0]], x0, y0))
+            fulls.append(full)
+        labelled = _label_boxes(boxes)
+        for (group, names), lab, full in zip(groups, labelled, fulls):
+            spec = self.specs[names[0]]
+            found, blobs = self._blobs(lab, depth, spec, len(names), k)
+            lost = blobs < len(names) or any(self._misses.get(n, 0) >= self.max_roi_misses for n in names)
             # search everywhere if the colour left the ROI (not if a bead is there but partly hidden)
             if len(found) < len(names) and not full and lost:
-                found = self._find(rgb, depth, 0, 0, w_img, h_img, spec, len(names), k, hsv_full())
+                lab = _label_boxes([_colour_box(hsv_full(), spec, 0, 0)])[0]
+                found, _ = self._blobs(lab, depth, spec, len(names), k)
             cand = [(uv, rot @ pc + trans, r) for uv, pc, r in found]
             if len(names) == 1:
                 assign = {names[0]: cand[0]} if cand else {}
@@ -177,34 +230,31 @@ class MarkerTracker:
                         self._prev_uv.pop(n, None)
         return Measurement(t_s=frame.t_s, points_mm=points, pixel_uv=pixels)
 
-    def _find(self, rgb, depth, x0, y0, x1, y1, spec: MarkerSpec, count: int, k: Intrinsics, hsv=None):
-        roi = rgb[y0:y1, x0:x1]
-        if roi.size == 0:
-            return []
-        hsv = cv2.cvtColor(roi, cv2.COLOR_RGB2HSV) if hsv is None else hsv
-        mask = cv2.inRange(hsv, spec.hsv_lo, spec.hsv_hi)
-        n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        self._last_blobs = int(np.sum(areas >= self.min_area_px))
-        if n <= 1:
-            return []
-        order = np.argsort(-areas)[:count] + 1
+    def _blobs(self, lab, depth: np.ndarray, spec: MarkerSpec, count: int, k: Intrinsics):
+        """The ``count`` largest whole beads of one labelled box -> ([(uv, p_cam, r_px)], blob count)."""
+        if lab is None:
+            return [], 0
+        x0, y0, labels, stats, cents, ids = lab
+        areas = stats[:, cv2.CC_STAT_AREA]
+        blobs = int(np.sum(areas >= self.min_area_px))
+        if blobs == 0:
+            return [], 0
+        droi = depth[y0:y0 + labels.shape[0], x0:x0 + labels.shape[1]]
         out = []
-        droi = depth[y0:y1, x0:x1]
-        for i in order:
-            if stats[i, cv2.CC_STAT_AREA] < self.min_area_px:
+        for j in np.argsort(-areas, kind="stable")[:count]:
+            if areas[j] < self.min_area_px:
                 continue
-            uv = cents[i] + (x0, y0)
-            pc = self._centre(droi, labels, i, stats[i], uv, x0, y0, spec, k)
+            uv = cents[j] + (x0, y0)
+            pc = self._centre(droi, labels, ids[j], stats[j], uv, x0, y0, spec, k)
             if pc is None:
                 continue
             r_px = k.fx * spec.radius_mm / pc[2]
             # a partly hidden bead has a shifted centroid: better no measurement than a biased one
-            if stats[i, cv2.CC_STAT_AREA] < self.min_fill * math.pi * r_px * r_px:
+            if areas[j] < self.min_fill * math.pi * r_px * r_px:
                 self.partial_rejects += 1
                 continue
             out.append((uv, pc, r_px))
-        return out
+        return out, blobs
 
     def _assign_pair(self, names, cand, points):
         """Two same-colour blobs: the proximal one (names[0]) is nearer seg2_tip (else smaller z)."""
