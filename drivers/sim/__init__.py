@@ -77,8 +77,12 @@ def make_sim_rig(geometry: RobotGeometry, *, scenario: str = "paper", seed: int 
                  with_endoscope: bool = True, plant: Plant | None = None,
                  plant_params: PlantParams | None = None, camera_to_rcm: np.ndarray | None = None,
                  latency_s: float | None = None, drop_rate: float | None = None,
-                 noise: RenderNoise | None = None) -> SimRig:
-    """Build a simulated rig. Devices are created closed; call ``open()`` on each (or ``open_all()``)."""
+                 noise: RenderNoise | None = None, threaded_camera: bool = False) -> SimRig:
+    """Build a simulated rig. Devices are created closed; call ``open()`` on each (or ``open_all()``).
+
+    ``threaded_camera=True``: the camera renders in its own grabber thread at its frame rate and
+    ``camera.latest()`` never renders on the caller's thread (for real-time use, e.g. the server);
+    the default renders lazily in ``latest()``, which a manual clock needs (tests, benchmarks)."""
     if scenario not in SCENARIOS:
         raise InvalidInputError(f"unknown scenario {scenario!r}; choose one of {SCENARIOS}")
     cam = _SCENARIO_CAMERA[scenario]
@@ -90,7 +94,7 @@ def make_sim_rig(geometry: RobotGeometry, *, scenario: str = "paper", seed: int 
     rng = np.random.default_rng([seed, 3])
     calib_h = _perturb(true_h, rng, cam["calib_mm"], cam["calib_deg"])
     camera = SimCamera(world, renderer, latency_s=cam["latency_s"] if latency_s is None else latency_s,
-                       drop_rate=cam["drop_rate"] if drop_rate is None else drop_rate)
+                       drop_rate=cam["drop_rate"] if drop_rate is None else drop_rate, threaded=threaded_camera)
     return SimRig(mode="sim", actuators=SimCableActuators(world), slide=SimSlide(world), pump=SimPump(world),
                   camera=camera, endoscope=SimEndoscope(world) if with_endoscope else None,
                   camera_to_rcm=calib_h, true_camera_to_rcm=true_h, faults=world.faults, world=world,

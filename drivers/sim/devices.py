@@ -6,6 +6,9 @@ silent servos, DeviceError for faults/alarms and use before open(), InvalidInput
 from __future__ import annotations
 
 import math
+import threading
+import time
+from collections import deque
 from typing import Callable
 
 import numpy as np
@@ -188,28 +191,55 @@ class SimPump(_Device):
 
 class SimCamera(_Device):
     """Eye-to-hand RGB-D camera. Frame n is captured at t0 + n/fps and delivered ``latency_s`` later;
-    a deterministic fraction ``drop_rate`` of frames never arrives. Renders lazily and caches."""
+    a deterministic fraction ``drop_rate`` of frames never arrives.
+
+    Default (``threaded=False``): ``latest()`` renders lazily on the caller's thread and caches, so
+    a manual clock can run the sim faster than real time. ``threaded=True``: like a real camera
+    driver, a grabber thread renders each frame when it is due on the world clock and ``latest()``
+    only returns the newest ready frame (never renders). Same frames, same faults, in both modes.
+    """
+
+    MAX_WAIT_S = 0.01  # grabber poll bound: a clock may jump (manual clocks) or faults may change
 
     def __init__(self, world: SimWorld, renderer: SceneRenderer, *, latency_s: float = 0.03,
-                 drop_rate: float = 0.0):
+                 drop_rate: float = 0.0, threaded: bool = False):
         super().__init__(world)
         self.renderer = renderer
         self.intrinsics: Intrinsics = renderer.intrinsics
         self.latency_s = float(latency_s)
         self.drop_rate = float(drop_rate)
+        self.threaded = bool(threaded)
+        self.render_cpu_s: deque[float] = deque(maxlen=1024)  # thread CPU time of each render
+        self.frames_rendered = 0
         self._cache: Frame | None = None
+        self._slot = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._fatal: Exception | None = None
+
+    def open(self) -> None:
+        self._open = True
+        if self.threaded and self._thread is None:
+            self._stop.clear()
+            self._fatal = None
+            self._thread = threading.Thread(target=self._grab, name="sim-camera", daemon=True)
+            self._thread.start()
 
     def close(self) -> None:
         self._open = False
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
 
     def _dropped(self, n: int) -> bool:
         if self.drop_rate <= 0 or n == 0:
             return False
         return np.random.default_rng([self._w.seed, 7, n]).random() < self.drop_rate
 
-    def latest(self) -> Frame | None:
-        if not self._open:
-            return None
+    def _due(self) -> tuple | None:
+        """The newest delivered frame newer than the cached one, snapshotted under the world lock:
+        (n, plant state, capture time, hidden markers, NaN depth), or None."""
         w = self._w
         with w.lock:
             now = w.advance()
@@ -220,16 +250,49 @@ class SimCamera(_Device):
             while n > 0 and (self._dropped(n) or n not in w.snapshots):
                 n -= 1
             if n < 0 or n not in w.snapshots:
-                return self._cache
+                return None
             if self._cache is not None and self._cache.seq >= n:
-                return self._cache
-            state = w.snapshots[n]
+                return None
             t_frame = w.frame_time(n)
-            hidden = w.faults.hidden_at(t_frame)
-            nan = w.faults.nan_at(t_frame)
-        rgb, depth = self.renderer.render(state, np.random.default_rng([w.seed, 11, n]), hidden=hidden, nan_depth=nan)
-        self._cache = Frame(t_s=t_frame, seq=n, color_rgb=rgb, depth_mm=depth, intrinsics=self.intrinsics)
+            return n, w.snapshots[n], t_frame, w.faults.hidden_at(t_frame), w.faults.nan_at(t_frame)
+
+    def _render(self, job: tuple) -> Frame:
+        n, state, t_frame, hidden, nan = job
+        c0 = time.thread_time()
+        rgb, depth = self.renderer.render(state, np.random.default_rng([self._w.seed, 11, n]), hidden=hidden,
+                                          nan_depth=nan)
+        self.render_cpu_s.append(time.thread_time() - c0)
+        self.frames_rendered += 1
+        return Frame(t_s=t_frame, seq=n, color_rgb=rgb, depth_mm=depth, intrinsics=self.intrinsics)
+
+    def latest(self) -> Frame | None:
+        if not self._open:
+            return None
+        if self.threaded:
+            if self._fatal is not None:
+                raise self._fatal
+            with self._slot:
+                return self._cache
+        job = self._due()
+        if job is not None:
+            self._cache = self._render(job)
         return self._cache
+
+    def _grab(self) -> None:
+        w = self._w
+        try:
+            while not self._stop.is_set():
+                job = self._due()
+                if job is not None:
+                    frame = self._render(job)
+                    with self._slot:
+                        self._cache = frame
+                # sleep until the next frame is delivered (bounded: the clock may not be real time)
+                t_cap = w.now() - self.latency_s
+                t_next = w.frame_time(math.floor((t_cap - w.t0) * w.fps + 1e-9) + 1) + self.latency_s
+                self._stop.wait(min(max(t_next - w.now(), 0.001), self.MAX_WAIT_S))
+        except Exception as exc:  # keep it for latest(): a dead grabber must not look like a stalled one
+            self._fatal = DeviceError(f"sim camera grabber stopped: {exc!r}")
 
 
 class SimEndoscope(_Device):

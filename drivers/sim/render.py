@@ -80,6 +80,7 @@ class SceneRenderer:
 
     def __post_init__(self) -> None:
         self._rcm_to_cam = np.linalg.inv(self.camera_to_rcm)
+        self._styles: dict[int, tuple[np.ndarray, list]] = {}
         k = self.intrinsics
         self._bg_rgb = np.empty((k.height, k.width, 3), np.uint8)
         self._bg_rgb[:] = BENCH_RGB
@@ -147,28 +148,35 @@ class SceneRenderer:
 
     def _draw_body(self, rgb: np.ndarray, depth: np.ndarray, state: PlantState) -> None:
         bb = state.backbone_mm
-        base = bb[0]
-        shaft = np.array([base - np.array([0.0, 0.0, 45.0]), base])
-        segs = [(shaft[0], shaft[1], 5.0, SHAFT_RGB)]
-        n_body = len(bb) - 2
-        for i in range(len(bb) - 1):
-            r = TUBE_RADIUS_MM if i < n_body else NOZZLE_RADIUS_MM
-            segs.append((bb[i], bb[i + 1], r, TUBE_RGB))
-        a = self.to_cam(np.array([s[0] for s in segs]))
-        b = self.to_cam(np.array([s[1] for s in segs]))
-        za, zb = a[:, 2], b[:, 2]
-        ua, ub = self.project(a), self.project(b)
-        order = np.argsort(-(za + zb))
-        f = self.intrinsics.fx
-        for i in order:
-            _, _, r, col = segs[i]
-            zm = 0.5 * (za[i] + zb[i])
-            th = max(1, int(round(2 * f * r / zm)))
-            p1 = (int(round(ua[i, 0] * 16)), int(round(ua[i, 1] * 16)))
-            p2 = (int(round(ub[i, 0] * 16)), int(round(ub[i, 1] * 16)))
-            shade = 0.8 + 0.2 * math.cos(i * 0.7)
-            cv2.line(rgb, p1, p2, tuple(int(c * shade) for c in col), th, cv2.LINE_8, 4)
-            cv2.line(depth, p1, p2, float(zm - 0.3 * r), th, cv2.LINE_8, 4)
+        n_seg = len(bb)  # the shaft, then one stroke per backbone interval (the last is the nozzle)
+        starts = np.empty((n_seg, 3))
+        ends = np.empty((n_seg, 3))
+        starts[0], ends[0] = bb[0] - (0.0, 0.0, 45.0), bb[0]
+        starts[1:], ends[1:] = bb[:-1], bb[1:]
+        radius, colours = self._stroke_style(n_seg)
+        a, b = self.to_cam(starts), self.to_cam(ends)
+        zm = 0.5 * (a[:, 2] + b[:, 2])
+        order = np.argsort(-(a[:, 2] + b[:, 2]))
+        th = np.maximum(1, np.rint(2 * self.intrinsics.fx * radius / zm)).astype(int).tolist()
+        p1 = np.rint(self.project(a) * 16).astype(int).tolist()
+        p2 = np.rint(self.project(b) * 16).astype(int).tolist()
+        z = (zm - 0.3 * radius).tolist()
+        for i in order.tolist():
+            cv2.line(rgb, p1[i], p2[i], colours[i], th[i], cv2.LINE_8, 4)
+            cv2.line(depth, p1[i], p2[i], z[i], th[i], cv2.LINE_8, 4)
+
+    def _stroke_style(self, n_seg: int) -> tuple[np.ndarray, list]:
+        """Per stroke radius (mm) and shaded colour, cached per stroke count (fixed per plant)."""
+        style = self._styles.get(n_seg)
+        if style is None:
+            radius = np.array([5.0] + [TUBE_RADIUS_MM] * (n_seg - 2) + [NOZZLE_RADIUS_MM])
+            colours = []
+            for i in range(n_seg):
+                col = SHAFT_RGB if i == 0 else TUBE_RGB
+                shade = 0.8 + 0.2 * math.cos(i * 0.7)
+                colours.append(tuple(int(c * shade) for c in col))
+            style = self._styles[n_seg] = (radius, colours)
+        return style
 
     def _draw_sphere(self, rgb, depth, c_cam, radius_mm, col, rng, bias) -> None:
         k = self.intrinsics
@@ -180,25 +188,25 @@ class SceneRenderer:
         y0, y1 = max(0, int(v0 - rpx)), min(k.height, int(v0 + rpx) + 2)
         if x1 <= x0 or y1 <= y0:
             return
-        uu, vv = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
-        dx, dy = (uu - k.cx) / k.fx, (vv - k.cy) / k.fy
+        dx = ((np.arange(x0, x1, dtype=float) - k.cx) / k.fx)[None, :]
+        dy = ((np.arange(y0, y1, dtype=float) - k.cy) / k.fy)[:, None]
         dd = dx * dx + dy * dy + 1.0
         dc = dx * c_cam[0] + dy * c_cam[1] + c_cam[2]
-        disc = dc * dc - dd * (c_cam @ c_cam - radius_mm * radius_mm)
-        hit = disc > 0
-        t = (dc - np.sqrt(np.maximum(disc, 0.0))) / dd  # depth z (ray has d_z = 1)
+        disc = np.maximum(dc * dc - dd * (c_cam @ c_cam - radius_mm * radius_mm), 0.0)
         zbuf = depth[y0:y1, x0:x1]
+        t = (dc - np.sqrt(disc)) / dd  # depth z (ray has d_z = 1)
         # a bead sits around the tube: the tube within one bead radius of it cannot hide it
         # (flat-depth tube strokes would), body parts further in front still do
-        hit &= (zbuf <= 0) | (t < zbuf + radius_mm) | ~np.isfinite(zbuf)
+        hit = (disc > 0) & ((zbuf <= 0) | (t < zbuf + radius_mm) | ~np.isfinite(zbuf))
         if not hit.any():
             return
-        cos_view = np.sqrt(np.maximum(disc, 0.0) / dd) / radius_mm  # -normal . view ray
+        disc_hit = disc[hit]
+        cos_view = np.sqrt(disc_hit / np.broadcast_to(dd, hit.shape)[hit]) / radius_mm  # -normal . view ray
         shade = np.clip(0.5 + 0.5 * cos_view, 0.5, 1.0)
-        patch = rgb[y0:y1, x0:x1]
-        colour = np.asarray(col, float)[None, :] * shade[hit][:, None]
-        patch[hit] = np.clip(colour, 0, 255).astype(np.uint8)
-        z = t[hit] + bias + rng.normal(0.0, self.noise.depth_sigma_mm, t[hit].shape)
+        colour = np.asarray(col, float)[None, :] * shade[:, None]
+        rgb[y0:y1, x0:x1][hit] = np.clip(colour, 0, 255).astype(np.uint8)
+        t_hit = t[hit]
+        z = t_hit + bias + rng.normal(0.0, self.noise.depth_sigma_mm, t_hit.shape)
         if self.noise.hole_rate > 0:
             z[rng.random(z.shape) < self.noise.hole_rate] = 0.0
         zbuf[hit] = z.astype(np.float32)

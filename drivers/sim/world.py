@@ -70,7 +70,8 @@ class Faults:
 
     # ---- queries used by the drivers ------------------------------------------------------
     def hidden_at(self, t_s: float) -> frozenset[str]:
-        return frozenset(m for m, (a, b) in self.occlusions.items() if a <= t_s < b)
+        # a copy: another thread (API, camera grabber) may add an occlusion meanwhile
+        return frozenset(m for m, (a, b) in list(self.occlusions.items()) if a <= t_s < b)
 
     def nan_at(self, t_s: float) -> bool:
         return self.nan_until is not None and self.nan_until[0] <= t_s < self.nan_until[1]
