@@ -82,21 +82,36 @@ def _load_camera_to_rcm(path: str):
     return h
 
 
+def check_rig_config(config: ServerConfig):
+    """Parse and check the rig's files (hardware TOML, calibrations) without opening anything,
+    so a bad file stops `vertip serve` with its message before any process starts."""
+    if not config.hardware:
+        return None
+    from vertip.core.errors import ConfigError
+    from vertip.drivers.hwconfig import load_hardware_config
+
+    if not config.camera_calibration:
+        raise ConfigError("--hardware needs --camera-calibration FILE (JSON {\"camera_to_rcm\": 4x4}, "
+                          "p_rcm = H @ p_cam) so the tracker can map markers into the RCM frame")
+    hw = load_hardware_config(config.hardware, config.geometry)
+    cam = _load_camera_to_rcm(config.camera_calibration)
+    cal = None
+    if config.cable_calibration:
+        from vertip.drivers.zeroing import load_calibration
+        cal = load_calibration(config.cable_calibration)
+    return hw, cam, cal
+
+
 def make_rig(config: ServerConfig):
     if config.hardware:
-        from vertip.core.errors import ConfigError
         from vertip.drivers.hardware import make_hardware_rig  # lazy: SDKs load only for the real rig
-        from vertip.drivers.hwconfig import load_hardware_config
 
-        if not config.camera_calibration:
-            raise ConfigError("--hardware needs --camera-calibration FILE (JSON {\"camera_to_rcm\": 4x4}, "
-                              "p_rcm = H @ p_cam) so the tracker can map markers into the RCM frame")
-        rig = make_hardware_rig(load_hardware_config(config.hardware, config.geometry), config.geometry)
-        rig.camera_to_rcm = _load_camera_to_rcm(config.camera_calibration)
-        if config.cable_calibration:  # explicit only: a calibration is never restored silently
-            from vertip.drivers.zeroing import apply_calibration, load_calibration
+        hw, cam, cal = check_rig_config(config)
+        rig = make_hardware_rig(hw, config.geometry)
+        rig.camera_to_rcm = cam
+        if cal is not None:  # explicit only: a calibration is never restored silently
+            from vertip.drivers.zeroing import apply_calibration
 
-            cal = load_calibration(config.cable_calibration)
             rig.after_open = lambda: apply_calibration(rig.actuators, cal)
         return rig
     from vertip.drivers.sim import make_sim_rig
@@ -105,10 +120,16 @@ def make_rig(config: ServerConfig):
 
 def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | None = None) -> FastAPI:
     config = config.with_token()
-    rig = rig if rig is not None else make_rig(config)
-    pipeline = pipeline if pipeline is not None else default_pipeline(config.geometry, rig)
     lease = Lease(config.lease_s)
-    loop = ControlLoop(config, rig, pipeline, lease=lease)
+    remote = config.control_process and rig is None and pipeline is None
+    if remote:  # the rig lives in the control process; this process serves the API
+        from vertip.server.control_process import RemoteLoop
+        check_rig_config(config)
+        loop = RemoteLoop(config, lease)
+    else:
+        rig = rig if rig is not None else make_rig(config)
+        pipeline = pipeline if pipeline is not None else default_pipeline(config.geometry, rig)
+        loop = ControlLoop(config, rig, pipeline, lease=lease)
     hub = Hub(config.telemetry_queue)
     loop.publishers.append(hub.publish)
     context = AppContext(config=config, loop=loop, lease=lease, hub=hub,
@@ -124,14 +145,9 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
                 loop.tick_listeners.append(context.scene.push_tick)
             except Exception as exc:  # the console works without the 3-D view; say why
                 loop.events.append({"t_s": 0.0, "level": "warning", "kind": "viser", "message": f"viser off: {exc}"})
-        if rig.mode == "sim" and getattr(rig, "endoscope", None) is not None and hasattr(rig, "ground_truth") \
-                and hasattr(rig.endoscope, "mm_per_px"):
-            try:
-                from vertip.server.sim_pool import SimPool
-                context.pool = SimPool(loop)
-                loop.tick_listeners.append(context.pool.on_tick)
-            except Exception as exc:
-                loop.events.append({"t_s": 0.0, "level": "warning", "kind": "pool", "message": f"no sim pool: {exc}"})
+        if not remote:
+            from vertip.server.sim_pool import attach_sim_pool
+            context.pool = attach_sim_pool(loop)
         if config.control_nice is not None:  # the event loop serves telemetry: just below the control thread
             try:
                 import os

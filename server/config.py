@@ -41,6 +41,9 @@ class ServerConfig:
     geometry: RobotGeometry = field(default_factory=lambda: DEFAULT_GEOMETRY)
     camera_fps: float = 20.0
     control_nice: int | None = -10  # nice of the control thread (needs the permission; None: leave it)
+    # the control loop in its own process (serve's default: no GIL shared with the API); off:
+    # a thread of this process (tests with stand-in rigs, `vertip run` in-process)
+    control_process: bool = False
     planner_process: bool = True  # suction planning in a child process (off: a thread, e.g. in tests)
 
     def __post_init__(self) -> None:

@@ -28,11 +28,13 @@ class AppContext:
     status_cache: tuple | None = None
 
 
-def ctx(request: Request) -> AppContext:
+# Dependencies are async on purpose: FastAPI runs sync ones in its threadpool, one thread hop
+# per dependency per request (100 status polls a second made that a visible cost).
+async def ctx(request: Request) -> AppContext:
     return request.app.state.ctx
 
 
-def require_token(request: Request) -> None:
+async def require_token(request: Request) -> None:
     c: AppContext = request.app.state.ctx
     check_token(c.config.token, request.headers, request.query_params)
     cid = request.headers.get("x-client-id")
@@ -40,7 +42,7 @@ def require_token(request: Request) -> None:
         c.lease.heartbeat(cid)
 
 
-def require_control(request: Request) -> str:
+async def require_control(request: Request) -> str:
     """The caller must hold (or be implicitly granted) the control lease; returns its client id."""
     c: AppContext = request.app.state.ctx
     cid = client_id_of(request)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
-import json
 import queue
 import time
 from dataclasses import dataclass
@@ -18,8 +17,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from vertip.core.errors import InvalidInputError, LimitError, StaleDataError, VertipError
-from vertip.core.kinematics import cables_from_config, config_from_cables, forward
+from vertip.core.errors import LimitError, StaleDataError, VertipError
+from vertip.core.kinematics import config_from_cables, forward
 from vertip.core.types import Command
 from vertip.server.config import ServerConfig
 from vertip.server.errors import StateConflict
@@ -40,6 +39,14 @@ class _Pending:
     future: concurrent.futures.Future
     t_submit: float
     tick_submit: int = 0
+
+
+async def request_checked(loop: Any, request: Request, payload: Any, timeout_s: float) -> dict[str, Any]:
+    """Check legality against ``loop.state`` now (fast 409), then ``loop.submit`` and await it."""
+    v = check(loop.state, request)
+    if not v.ok:
+        raise StateConflict(v.reason, state=loop.state.value, needed=tuple(s.value for s in v.needed))
+    return await asyncio.wait_for(asyncio.wrap_future(loop.submit(request, payload)), timeout_s)
 
 
 class ControlLoop:
@@ -87,7 +94,8 @@ class ControlLoop:
         self.publishers: list[Callable[[str, dict[str, Any]], None]] = []  # called on the event loop
         self.tick_listeners: list[Callable[[dict[str, Any]], None]] = []  # called on the device thread
         self._task: asyncio.Future | None = None
-        self._aloop: asyncio.AbstractEventLoop | None = None
+        self.emit: Callable[[str, dict[str, Any]], None] | None = None  # device thread -> consumers
+        self._changed_runs: set[str] = set()
         self._stop = False
         self._prev_start: float | None = None
 
@@ -99,11 +107,7 @@ class ControlLoop:
 
     async def request(self, request: Request, payload: Any = None, timeout_s: float = 5.0) -> dict[str, Any]:
         """Check legality now (fast 409), then apply at the next tick and return the snapshot."""
-        v = check(self.state, request)
-        if not v.ok:
-            raise StateConflict(v.reason, state=self.state.value, needed=tuple(s.value for s in v.needed))
-        fut = self.submit(request, payload)
-        return await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
+        return await request_checked(self, request, payload, timeout_s)
 
     # ---------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -111,11 +115,9 @@ class ControlLoop:
         supervises it). Pacing on that thread keeps the tick timing independent of how busy the
         event loop is with HTTP and WebSocket work; results come back via call_soon_threadsafe."""
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self.io, self._open_devices)
-        # Requests are served from here on: status must be complete before the first tick lands.
-        self._publish_snapshot(self.clock())
-        self._aloop = loop
-        self._task = asyncio.ensure_future(loop.run_in_executor(self.io, self._pace_thread))
+        await loop.run_in_executor(self.io, self.open_devices)
+        self.emit = lambda text, tick: loop.call_soon_threadsafe(self._publish, text, tick)
+        self._task = asyncio.ensure_future(loop.run_in_executor(self.io, self.pace_forever))
 
     async def stop(self) -> None:
         self._stop = True
@@ -125,8 +127,17 @@ class ControlLoop:
             except (asyncio.TimeoutError, asyncio.CancelledError):
                 pass
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self.io, self._shutdown)
+        await loop.run_in_executor(self.io, self.shutdown)
         self.io.shutdown(wait=True)
+
+    def request_stop(self) -> None:
+        self._stop = True
+
+    def open_devices(self) -> None:
+        """Open every device, then publish a complete status (requests are served from here
+        on: status must be complete before the first tick lands)."""
+        self._open_devices()
+        self._publish_snapshot(self.clock())
 
     def _open_devices(self) -> None:
         for d in self.rig.devices():
@@ -142,7 +153,8 @@ class ControlLoop:
             except Exception as exc:
                 self._enter_fault("device", f"after-open step failed: {type(exc).__name__}: {exc}")
 
-    def _shutdown(self) -> None:
+    def shutdown(self) -> None:
+        """After the pacing has stopped: end the run, pump off, slide held, devices closed."""
         if self.run is not None:
             self._end_run("aborted", "server shutdown")
         for rec, end in self._closing:
@@ -182,7 +194,7 @@ class ControlLoop:
         except (OSError, AttributeError, ValueError):
             self.priority = None
 
-    def _pace_thread(self) -> None:
+    def pace_forever(self) -> None:
         """Absolute-deadline pacing: tick k starts at t0 + k*period; late ticks are counted as
         missed and skipped, never bunched up to catch up."""
         period = self.cfg.period_s
@@ -206,9 +218,9 @@ class ControlLoop:
             except Exception as exc:  # a bug in a tick must not kill the loop: fault and go on
                 self._enter_fault("internal", f"tick failed: {type(exc).__name__}: {exc}")
                 text, tick = None, None
-            if text is not None and self._aloop is not None:
+            if text is not None and self.emit is not None:
                 try:
-                    self._aloop.call_soon_threadsafe(self._publish, text, tick)
+                    self.emit(text, tick)
                 except RuntimeError:  # event loop closed during shutdown
                     return
             deadline += period
@@ -718,6 +730,7 @@ class ControlLoop:
             "run": None if self.run is None else self.run.info(),
             "recording_id": None if self.recorder is None else self.recorder.id,
             "health_issue": self.health_issue,
+            "reference_tip_mm": self.reference_tip().tolist(),  # where a relative jog starts
         }
 
     def _publish_snapshot(self, now: float) -> dict[str, Any]:
@@ -727,11 +740,39 @@ class ControlLoop:
         for run in [self.run, *self._ended]:
             if run is not None:
                 self.run_infos[run.run_id] = run.info()
+                self._changed_runs.add(run.run_id)
         self._ended.clear()
         while len(self.run_infos) > 50:
             self.run_infos.pop(next(iter(self.run_infos)))
         self.snapshot = snap
         return snap
+
+    def peek_changed_run_infos(self) -> dict[str, dict[str, Any]]:
+        return {r: self.run_infos[r] for r in list(self._changed_runs) if r in self.run_infos}
+
+    def take_changed_run_infos(self) -> dict[str, dict[str, Any]]:
+        """Device thread: run infos updated since the last call (what a remote mirror needs)."""
+        out = self.peek_changed_run_infos()
+        self._changed_runs.clear()
+        return out
+
+    def capture_endoscope(self) -> tuple[np.ndarray, Any]:
+        """Any thread: the newest endoscope frame (RGB) and its work-plane calibration (None if
+        uncalibrated)."""
+        from vertip.core.errors import DeviceError
+
+        rig = self.rig
+        cam = getattr(rig, "endoscope", None)
+        if cam is None:
+            raise DeviceError("this rig has no endoscope camera: upload an image instead")
+        frame = cam.latest()
+        if frame is None:
+            raise DeviceError("the endoscope has not delivered a frame yet; retry in a second")
+        calib = getattr(rig, "endoscope_homography", None)
+        if calib is None and rig.mode == "sim" and hasattr(cam, "mm_per_px"):
+            from vertip.server.suction_adapter import sim_endoscope_homography
+            calib = sim_endoscope_homography(cam, self.geometry.work_plane_z_mm)
+        return np.ascontiguousarray(frame.color_rgb), calib
 
     def run_info(self, run_id: str) -> dict[str, Any] | None:
         return self.run_infos.get(run_id)

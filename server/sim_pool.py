@@ -64,3 +64,19 @@ class SimPool:
                              fraction_in_band=None if not np.isfinite(p.fraction_in_band) else round(p.fraction_in_band, 4),
                              immersion_mm=None if not np.isfinite(p.last_immersion_mm) else round(p.last_immersion_mm, 3),
                              volume_mm3=round(p.volume_mm3, 2))
+
+
+def attach_sim_pool(loop: Any) -> "SimPool | None":
+    """On a simulated rig with an endoscope: the pool, drawn by it and drained on every tick.
+    Elsewhere (hardware, stand-in rigs) None; a failure is logged as an event, not raised."""
+    rig = loop.rig
+    if rig.mode != "sim" or getattr(rig, "endoscope", None) is None or not hasattr(rig, "ground_truth") \
+            or not hasattr(rig.endoscope, "mm_per_px"):
+        return None
+    try:
+        pool = SimPool(loop)
+    except Exception as exc:
+        loop.events.append({"t_s": 0.0, "level": "warning", "kind": "pool", "message": f"no sim pool: {exc}"})
+        return None
+    loop.tick_listeners.append(pool.on_tick)
+    return pool

@@ -84,10 +84,11 @@ def test_websocket_telemetry_auth_and_abort(tmp_path):
 
 
 def test_kill_9_during_run_leaves_readable_recording(tmp_path):
+    """Both processes (API and control) killed at once, as in a power cut of the PC."""
     rec_dir = tmp_path / "rec"
     proc = subprocess.Popen([sys.executable, "-m", "vertip.server.cli", "serve", "--port", "0", "--no-viser",
                              "--rate-hz", "50", "--recordings", str(rec_dir), "--token", TOKEN],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     try:
         line = proc.stdout.readline()
         m = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=", line)
@@ -104,11 +105,11 @@ def test_kill_9_during_run_leaves_readable_recording(tmp_path):
             assert r.status_code == 201, r.text
             rec_id = r.json()["recording_id"]
             time.sleep(1.5)
-        os.kill(proc.pid, signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole group: the control process too
         proc.wait(5)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
     rec = read_recording(rec_dir / rec_id)
     assert rec.header["run"]["name"] == "oval"
     assert len(rec.ticks) > 20 and not rec.complete

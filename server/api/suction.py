@@ -16,7 +16,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 
-from vertip.core.errors import DeviceError, InvalidInputError
+from vertip.core.errors import InvalidInputError
 from vertip.server.deps import AppContext, ctx, require_control, require_token
 from vertip.server.errors import NotFound, PayloadTooLarge, UnsupportedMedia
 from vertip.server.models import CalibrationRequest, PlanRequest, SuctionStartRequest
@@ -143,19 +143,9 @@ async def upload(request: Request, c: AppContext = Depends(ctx), _=Depends(requi
 
 @router.post("/capture", status_code=201)
 async def capture(c: AppContext = Depends(ctx), _=Depends(require_control)):
-    rig = c.loop.rig
-    cam = getattr(rig, "endoscope", None)
-    if cam is None:
-        raise DeviceError("this rig has no endoscope camera: upload an image instead")
-    frame = await _in_executor(c, cam.latest)  # the device thread is busy pacing the loop
-    if frame is None:
-        raise DeviceError("the endoscope has not delivered a frame yet; retry in a second")
-    calib = getattr(rig, "endoscope_homography", None)
-    if calib is None and rig.mode == "sim" and hasattr(cam, "mm_per_px"):
-        from vertip.server.suction_adapter import sim_endoscope_homography
-        calib = sim_endoscope_homography(cam, c.config.geometry.work_plane_z_mm)
-    iid = store(c).add_image(np.ascontiguousarray(frame.color_rgb), "endoscope", calib)
-    return {"image_id": iid, "width": int(frame.color_rgb.shape[1]), "height": int(frame.color_rgb.shape[0]),
+    rgb, calib = await _in_executor(c, c.loop.capture_endoscope)  # never on the control thread
+    iid = store(c).add_image(rgb, "endoscope", calib)
+    return {"image_id": iid, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]),
             "calibrated": calib is not None}
 
 

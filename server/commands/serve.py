@@ -26,13 +26,17 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
                    help="hardware: pretension zero calibration to apply at start (see `vertip calibrate`)")
     p.add_argument("--no-viser", action="store_true", help="do not start the 3-D scene server")
     p.add_argument("--viser-port", type=int, default=0, help="viser port (0 = any free port)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the control loop as a thread of the server process instead of its own process "
+                        "(debugging; its timing then shares the GIL with the API)")
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
     return ServerConfig(host=args.host, port=args.port, token=args.token, rate_hz=args.rate_hz,
                         recordings_dir=Path(args.recordings), scenario=args.scenario, seed=args.seed,
                         hardware=args.hardware, camera_calibration=args.camera_calibration,
-                        cable_calibration=args.cable_calibration, viser=not args.no_viser, viser_port=args.viser_port).with_token()
+                        cable_calibration=args.cable_calibration, viser=not args.no_viser, viser_port=args.viser_port,
+                        control_process=not getattr(args, "in_process", False)).with_token()
 
 
 def register(subparsers) -> None:
