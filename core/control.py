@@ -31,6 +31,7 @@ import numpy as np
 
 from .config import RobotGeometry
 from .errors import InvalidInputError
+from .fastkin import TwoSegmentFK
 from .ik import PointIK, wrap_angle
 from .kinematics import cables_from_config, config_from_cables, forward, segment_config_from_position, segment_rotation
 from .plant import NOZZLE_MARKER_OFFSETS_MM
@@ -215,6 +216,9 @@ class TipController:
         self.geometry = geometry
         self.config = config or ControllerConfig()
         self._ik = PointIK(geometry)
+        self._fk = TwoSegmentFK(geometry)
+        self._kp = np.broadcast_to(np.atleast_1d(np.asarray(self.config.kp, float)), (4,))
+        self._kdiag = self.config.gain_per_dt(self._kp, 1.0 / self.config.reference_rate_hz)  # (35) per reference tick
         self.reset(np.zeros(4), geometry.slide_min_mm)
 
     # ---- state --------------------------------------------------------------------------
@@ -232,7 +236,7 @@ class TipController:
         self._x_ff: np.ndarray | None = None
         self._last_cmd = clamp_command(self.geometry, psi, h)
         self._last_h = h
-        self._prev_psi_d: np.ndarray | None = None
+        self._prev_u_d: np.ndarray | None = None
         self._t_last: float | None = None
         if not hasattr(self, "_t_bias"):
             self._t_bias = np.zeros(2)
@@ -249,11 +253,11 @@ class TipController:
         u = self._u_lag
         if self.config.law == "improved" and self.config.adapt and self._model.n >= 20:
             u = self._model.predict(u)  # the learnt plant map: the residual left is small and slow
-        pose = forward(self.geometry, u_to_psi(u), self._last_h)
-        tips, t = pose.seg_tips_mm, pose.tip_rotation[:, 2]
+        tip1, tip2, t = self._fk.tips_and_tangent(u, self._last_h)
+        tip2, t = np.array(tip2), np.array(t)
         o1, o2 = NOZZLE_MARKER_OFFSETS_MM
-        return {"seg1_tip": tips[0], "seg2_tip": tips[1], "tip_marker_1": tips[1] + o1 * t,
-                "tip_marker_2": tips[1] + o2 * t}
+        return {"seg1_tip": np.array(tip1), "seg2_tip": tip2, "tip_marker_1": tip2 + o1 * t,
+                "tip_marker_2": tip2 + o2 * t}
 
     # ---- helpers ------------------------------------------------------------------------
     def _ff(self, ref: np.ndarray) -> tuple[np.ndarray, float]:
@@ -261,12 +265,16 @@ class TipController:
         return np.array([th1, ph1, th2, ph2]), h
 
     def _task(self, u: np.ndarray, h: float) -> np.ndarray:
-        """y = (tip xyz, tip tangent xy) of the model for (..., 4) u."""
-        pose = forward(self.geometry, u_to_psi(u), h)
-        return np.concatenate([pose.tip_mm, pose.tip_rotation[..., :2, 2]], axis=-1)
+        """y = (tip xyz, tip tangent xy) of the model for (k, 4) u (scalar FK per row: cheaper
+        than one batched numpy FK at this size)."""
+        y = np.empty((len(u), 5))
+        for i, row in enumerate(u.tolist()):
+            _, tip, t = self._fk.tips_and_tangent(row, h)
+            y[i] = (*tip, t[0], t[1])
+        return y
 
     def _task_jacobian(self, u: np.ndarray, h: float, u_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """dy/d(u, h) at u (forward differences) and the tangent xy of u_meas, in one batched FK."""
+        """dy/d(u, h) at u (forward differences) and the tangent xy of u_meas."""
         eps = 1e-5
         y = self._task(np.vstack([u, u + eps * np.eye(4), u_meas]), h)
         j = np.zeros((5, 5))
@@ -310,21 +318,21 @@ class TipController:
         degraded = "ok" if age <= c.max_age_hold_s else ("hold" if age <= c.max_age_pause_s else "pause")
         err_mm = np.zeros(3)
         e_u = np.zeros(4)
-        kp = np.broadcast_to(np.atleast_1d(np.asarray(c.kp, float)), (4,))
+        kp = self._kp
         if c.mode == "closed" and degraded == "ok":
             tips = state.seg_tips_mm
             err_mm = ref - tips[-1]
-            psi_c = measured_config(g, tips, self._last_h)
-            e_u = u_d - psi_to_u(psi_c)
+            u_c = psi_to_u(measured_config(g, tips, self._last_h))
+            e_u = u_d - u_c
             if adapt:
-                self._model.update(self._u_lag, psi_to_u(psi_c))
+                self._model.update(self._u_lag, u_c)
             du_old = self._du.copy()
             if c.law == "paper":
                 self._du = self._du + c.gain_per_dt(kp, dt_s) * e_u
                 self._dh = self._dh + float(c.gain_per_dt(c.kz, dt_s)) * float(err_mm[2])
             else:
                 u_now = u_ff + self._du
-                jac, t_cfg = self._task_jacobian(u_now, h_ff + self._dh, psi_to_u(psi_c))
+                jac, t_cfg = self._task_jacobian(u_now, h_ff + self._dh, u_c)
                 self._fuse_tangent(state, t_cfg, dt_s)
                 y = np.concatenate([tips[-1], t_cfg + self._t_bias])
                 e_y = np.concatenate([ref, [0.0, 0.0]]) - y
@@ -354,11 +362,11 @@ class TipController:
         else:
             self._u_lag = psi_to_u(cmd.psi_rad)
         self._last_cmd, self._last_h = cmd, cmd.slide_mm
-        kdiag = c.gain_per_dt(kp, 1.0 / c.reference_rate_hz)
+        kdiag = self._kdiag
         v = 0.5 * float(e_u @ (kdiag * e_u))
-        psi_d_dot = np.zeros(4) if self._prev_psi_d is None or dt_s <= 0 else psi_to_u(psi_d) - psi_to_u(self._prev_psi_d)
+        psi_d_dot = np.zeros(4) if self._prev_u_d is None or dt_s <= 0 else u_d - self._prev_u_d
         vdot = float((1 - c.lambda_) * e_u @ (kdiag * psi_d_dot) - c.lambda_ * e_u @ (kdiag * kdiag * e_u))
-        self._prev_psi_d = psi_d
+        self._prev_u_d = u_d
         return ControlOutput(command=cmd, degraded=degraded, psi_desired=psi_d, h_desired_mm=float(h_d),
                              error_mm=err_mm, error_psi=e_u, lyapunov_v=v, lyapunov_vdot_pred=vdot,
                              age_s=float(age), law=c.law if c.mode == "closed" else "open")
