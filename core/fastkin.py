@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .config import RobotGeometry
 from .errors import InvalidInputError
 
 
 class TwoSegmentFK:
-    """``tips_and_tangent(u, h)`` -> (tip1 xyz, tip2 xyz, tip tangent xyz), RCM frame, mm."""
+    """``tips_and_tangent(u, h)`` -> (tip1 xyz, tip2 xyz, tip tangent xyz), RCM frame, mm;
+    ``pose(u, h)`` -> (segment tips (2, 3), tip rotation (3, 3)) as arrays."""
 
     def __init__(self, geometry: RobotGeometry):
         if geometry.n_segments != 2:
@@ -32,17 +35,28 @@ class TwoSegmentFK:
             return a / th, b / th, math.cos(th), math.sin(th), length * 2.0 * sh * sh / th, length * math.sin(th) / th
         return 1.0, 0.0, 1.0, 0.0, 0.0, length
 
+    @staticmethod
+    def _rotation(cp: float, sp: float, ct: float, st: float) -> tuple[float, ...]:
+        """Rz(phi) Ry(theta) Rz(-phi), eq. (12): r00, r01, r02, r11, r12, r20, r21, r22 (r10 = r01)."""
+        vc = ct - 1.0
+        return cp * cp * vc + 1.0, cp * sp * vc, cp * st, sp * sp * vc + 1.0, sp * st, -cp * st, -sp * st, ct
+
+    def pose(self, u, h_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        tip1, tip2, _ = self.tips_and_tangent(u, h_mm)
+        a1, b1, a2, b2 = (float(x) for x in u)
+        r1 = self._rotation(*self._segment(a1, b1, self._l1)[:4])
+        r2 = self._rotation(*self._segment(a2, b2, self._l2)[:4])
+        m1 = np.array(((r1[0], r1[1], r1[2]), (r1[1], r1[3], r1[4]), (r1[5], r1[6], r1[7])))
+        m2 = np.array(((r2[0], r2[1], r2[2]), (r2[1], r2[3], r2[4]), (r2[5], r2[6], r2[7])))
+        return np.array((tip1, tip2)), m1 @ m2
+
     def tips_and_tangent(self, u, h_mm: float) -> tuple[tuple[float, float, float], ...]:
         a1, b1, a2, b2 = (float(x) for x in u)
         if not all(map(math.isfinite, (a1, b1, a2, b2, h_mm))):
             raise InvalidInputError("u/h contains NaN or infinity")  # as forward() does
         cp, sp, ct, st, rad, ax = self._segment(a1, b1, self._l1)
         cq, sq, ct2, st2, rad2, ax2 = self._segment(a2, b2, self._l2)
-        # R1 = Rz(phi1) Ry(theta1) Rz(-phi1) (symmetric in its xy block), eq. (12)
-        vc = ct - 1.0
-        r00, r01, r02 = cp * cp * vc + 1.0, cp * sp * vc, cp * st
-        r11, r12 = sp * sp * vc + 1.0, sp * st
-        r20, r21, r22 = -cp * st, -sp * st, ct
+        r00, r01, r02, r11, r12, r20, r21, r22 = self._rotation(cp, sp, ct, st)
         px, py, pz = rad2 * cq, rad2 * sq, ax2  # segment 2's tip in its base frame
         tx, ty, tz = cq * st2, sq * st2, ct2  # segment 2's tangent in its base frame
         zb = self._base_mm + float(h_mm)

@@ -29,7 +29,8 @@ import numpy as np
 
 from .config import RobotGeometry
 from .errors import InvalidInputError
-from .kinematics import forward, segment_position, segment_rotation
+from .fastkin import TwoSegmentFK
+from .kinematics import segment_position, segment_rotation
 
 SCENARIOS = ("ideal", "paper", "harsh")
 
@@ -154,6 +155,7 @@ class PcPlant:
         cables = tuple(replace(c, radius_mm=c.radius_mm * self.params.radius_scale) for c in geometry.cables)
         self.true_geometry = geometry.replace(segment_lengths_mm=lengths, cables=cables)
         self._pinv = -np.linalg.pinv(self.true_geometry.actuation_basis())
+        self._fk = TwoSegmentFK(self.true_geometry)
         self.reset()
 
     # ---- internals ----------------------------------------------------------------------
@@ -183,9 +185,7 @@ class PcPlant:
         g = self.true_geometry
         psi = _psi_of(self._u)
         h = self._h
-        pose = forward(g, psi, h)
-        tips = pose.seg_tips_mm
-        r = pose.tip_rotation
+        tips, r = self._fk.pose(self._u, h)  # = forward(g, psi, h) to ~1e-13 mm, without numpy overhead
         t = r[:, 2]
         markers = {
             "seg1_tip": tips[0].copy(),
@@ -193,8 +193,9 @@ class PcPlant:
             "tip_marker_1": tips[1] + NOZZLE_MARKER_OFFSETS_MM[0] * t,
             "tip_marker_2": tips[1] + NOZZLE_MARKER_OFFSETS_MM[1] * t,
         }
+        tip_angle_deg = math.degrees(math.atan2(math.hypot(t[0], t[1]), t[2]))
         return PlantState(t_s=self._t, psi_true=psi, h_true_mm=h, seg_tips_mm=tips, tip_rotation=r,
-                          tip_angle_deg=float(pose.tip_angle_deg), markers_mm=markers,
+                          tip_angle_deg=tip_angle_deg, markers_mm=markers,
                           q_actual_mm=self._q_servo.copy(), geometry=g)
 
     # ---- public -------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The controller's scalar two-segment FK (core/fastkin.py) equals kinematics.forward."""
+"""The scalar two-segment FK (core/fastkin.py; controller and sim plant) equals kinematics.forward."""
 from types import SimpleNamespace
 
 import numpy as np
@@ -22,6 +22,9 @@ def _check(u, h):
     assert np.allclose(tip1, pose.seg_tips_mm[0], rtol=0, atol=1e-9)
     assert np.allclose(tip2, pose.seg_tips_mm[1], rtol=0, atol=1e-9)
     assert np.allclose(tangent, pose.tip_rotation[:, 2], rtol=0, atol=1e-12)
+    tips, rot = FK.pose(u, h)
+    assert np.allclose(tips, pose.seg_tips_mm, rtol=0, atol=1e-9)
+    assert np.allclose(rot, pose.tip_rotation, rtol=0, atol=1e-12)
 
 
 @settings(max_examples=300, deadline=None)
