@@ -115,7 +115,9 @@ def make_rig(config: ServerConfig):
             rig.after_open = lambda: apply_calibration(rig.actuators, cal)
         return rig
     from vertip.drivers.sim import make_sim_rig
-    return make_sim_rig(config.geometry, scenario=config.scenario, seed=config.seed, camera_fps=config.camera_fps)
+    # real time: frames render on the camera's own thread, never inside a control tick
+    return make_sim_rig(config.geometry, scenario=config.scenario, seed=config.seed, camera_fps=config.camera_fps,
+                        threaded_camera=True)
 
 
 def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | None = None) -> FastAPI:

@@ -41,6 +41,9 @@ class ServerConfig:
     geometry: RobotGeometry = field(default_factory=lambda: DEFAULT_GEOMETRY)
     camera_fps: float = 20.0
     control_nice: int | None = -10  # nice of the control thread (needs the permission; None: leave it)
+    # SCHED_FIFO priority of the control thread when it has its own process (needs the permission,
+    # else control_nice applies; the kernel's RT throttling still leaves the machine 5 %). None: off
+    control_rt_priority: int | None = 20
     # the control loop in its own process (serve's default: no GIL shared with the API); off:
     # a thread of this process (tests with stand-in rigs, `vertip run` in-process)
     control_process: bool = False
@@ -63,6 +66,8 @@ class ServerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.control_rt_priority is not None and not (1 <= int(self.control_rt_priority) <= 99):
+            raise ConfigError(f"control_rt_priority must be in [1, 99] or None, got {self.control_rt_priority}")
         object.__setattr__(self, "recordings_dir", Path(self.recordings_dir))
 
     @property

@@ -129,9 +129,15 @@ def _rig_info(rig: Any, geometry) -> dict[str, Any]:
 
 def child_main(config: ServerConfig, conn) -> None:
     """Entry point of the control process (spawned: no threads or sockets inherited)."""
+    import os
     import sys
 
-    sys.setswitchinterval(0.001)  # the outbox/command threads hand the GIL back quickly
+    sys.setswitchinterval(0.001)  # the outbox/command/camera threads hand the GIL back quickly
+    if config.control_nice is not None:  # every thread of this process (they inherit it): a thread
+        try:  # holding the GIL the control thread waits for must get the CPU soon too
+            os.setpriority(os.PRIO_PROCESS, 0, int(config.control_nice))
+        except OSError:
+            pass
     from vertip.server.app import make_rig
     from vertip.server.pipeline import default_pipeline
     from vertip.server.sim_pool import attach_sim_pool
@@ -144,7 +150,7 @@ def child_main(config: ServerConfig, conn) -> None:
         conn.close()
         return
     lease = LeaseMirror()
-    loop = ControlLoop(config, rig, pipeline, lease=lease)
+    loop = ControlLoop(config, rig, pipeline, lease=lease, realtime=True)
     attach_sim_pool(loop)
     out = _Outbox(conn)
     stats_at = [0.0]

@@ -51,8 +51,10 @@ async def request_checked(loop: Any, request: Request, payload: Any, timeout_s: 
 
 class ControlLoop:
     def __init__(self, config: ServerConfig, rig: Any, pipeline: Pipeline, *, lease: Any = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, realtime: bool = False):
         self.cfg, self.rig, self.pipe, self.lease = config, rig, pipeline, lease
+        self.realtime = realtime  # may use real-time scheduling (the loop owns its process)
+        self.scheduling = "default"
         self.geometry = config.geometry
         self.clock = clock
         self.state = State.DISABLED
@@ -181,18 +183,28 @@ class ControlLoop:
                 pass
 
     def _raise_priority(self) -> None:
-        """Best effort: a higher CPU priority (lower nice) for this thread only, as control
-        loops usually get; without the permission it stays as it is."""
+        """Best effort, for this thread only, as control loops usually get: real-time FIFO
+        scheduling when this loop owns its process (``realtime``; nothing else in it can hog the
+        GIL) and the OS permits it, else a lower nice. Without the permission it stays as it is."""
+        import os
+        import threading
+
+        self.scheduling = "default"
+        prio = self.cfg.control_rt_priority
+        if self.realtime and prio is not None and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
+                self.scheduling = f"SCHED_FIFO {int(prio)}"
+                return
+            except (OSError, AttributeError, ValueError):
+                pass
         if self.cfg.control_nice is None:
             return
         try:
-            import os
-            import threading
-
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(self.cfg.control_nice))
-            self.priority = int(self.cfg.control_nice)
+            self.scheduling = f"nice {int(self.cfg.control_nice)}"
         except (OSError, AttributeError, ValueError):
-            self.priority = None
+            pass
 
     def pace_forever(self) -> None:
         """Absolute-deadline pacing: tick k starts at t0 + k*period; late ticks are counted as
@@ -788,7 +800,8 @@ class ControlLoop:
                 "abort_ticks_max": max(self.abort_ticks) if self.abort_ticks else None,
                 "ticks": self.tick_n,
                 "period_ms_max": float(p.max()) if p.size else None, "compute_ms_p50": pct(c, 50),
-                "compute_ms_p99": pct(c, 99), "overruns": self.overruns, "missed_ticks": self.missed_ticks}
+                "compute_ms_p99": pct(c, 99), "overruns": self.overruns, "missed_ticks": self.missed_ticks,
+                "scheduling": self.scheduling}
 
 
 def telemetry_from_record(tick: dict[str, Any], n_segments: int, n_cables: int, run: RunState | None = None,

@@ -58,13 +58,24 @@ def store(c: AppContext) -> Store:
 
 
 def _background_priority() -> None:
-    """Planner process: background priority, so planning never competes with the loop."""
+    """Planner process: background priority, so planning never competes with the loop; and it
+    exits when the console does (pool workers do not notice a parent that died or was killed)."""
     import os
+    import threading
+    import time
 
     try:
         os.nice(10)
     except OSError:
         pass
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 async def run_planner(c: AppContext, fn, *args):

@@ -1,14 +1,17 @@
 """Control loop under load: period, missed ticks, compute, abort and telemetry latency.
 
-Starts `vertip serve` (simulated rig, viser on) in a child process on a free loopback port,
-then from this process: keeps a trajectory run going (aborting and restarting it to measure
-abort latency), 20 telemetry WebSocket clients, 100 status requests per second and one
-suction upload + plan of a 4K image. Bounded in time and counts; loopback only.
+Starts `vertip serve` (simulated rig, viser on; the control loop in its own process) on a free
+loopback port. This process keeps a trajectory run going (aborting and restarting it to measure
+abort latency) and reads 20 telemetry WebSocket streams; a second process sends 100 status
+requests per second and one suction upload + plan of a 4K image (so the load generator's own
+client work never delays the telemetry receivers). Telemetry latency is client receive time
+minus the tick's start (wall_s), so it includes the tick's compute. Bounded; loopback only.
 """
 from __future__ import annotations
 
 import asyncio
 import json
+import multiprocessing
 import os
 import re
 import subprocess
@@ -71,6 +74,56 @@ def _start_server(rate_hz: float, rec_dir: str, viser: bool):
     return proc, m.group(1)
 
 
+async def _load(base: str, rps: float, duration_s: float, png: bytes | None, seed) -> tuple[list[float], dict]:
+    import httpx
+
+    hdr = {"Authorization": f"Bearer {TOKEN}", "X-Client-Id": "bench"}
+    status_ms: list[float] = []
+    suction: dict = {}
+    async with httpx.AsyncClient(base_url=base, headers=hdr, timeout=60.0,
+                                 limits=httpx.Limits(max_connections=40)) as c:
+        async def status_load():
+            period = 1.0 / rps
+            t_end = time.monotonic() + duration_s
+            nxt = time.monotonic()
+            pending = set()
+            while time.monotonic() < t_end:
+                async def one():
+                    t0 = time.perf_counter()
+                    await c.get("/api/status")
+                    status_ms.append((time.perf_counter() - t0) * 1e3)
+                pending.add(asyncio.create_task(one()))
+                pending = {p for p in pending if not p.done()}
+                nxt += period
+                await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+            await asyncio.gather(*pending, return_exceptions=True)
+
+        async def suction_job():
+            if png is None:
+                return
+            await asyncio.sleep(1.0)
+            t0 = time.perf_counter()
+            r = await c.post("/api/suction/image", files={"file": ("scene4k.png", png, "image/png")})
+            suction["bytes"] = len(png)
+            suction["upload_status"] = r.status_code
+            suction["upload_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+            if r.status_code == 201:
+                iid = r.json()["image_id"]
+                t0 = time.perf_counter()
+                r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": seed})
+                suction["plan_status"] = r.status_code
+                suction["plan_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+            if r.status_code != 200:
+                suction["plan_detail"] = r.json().get("detail")
+
+        await asyncio.gather(status_load(), suction_job())
+    return status_ms, suction
+
+
+def _load_process(base, rps, duration_s, png, seed, results) -> None:
+    results.put(asyncio.run(_load(base, rps, duration_s, png, seed)))
+
+
 async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float] | None) -> dict:
     import httpx
     from websockets.asyncio.client import connect
@@ -122,23 +175,6 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                         if i == 0 and len(ticks) % 10 == 0:
                             await ws.send(json.dumps({"type": "heartbeat", "client_id": "bench"}))
 
-            status_ms: list[float] = []
-
-            async def status_load():
-                period = 1.0 / args.status_rps
-                nxt = time.monotonic()
-                pending = set()
-                while not stop.is_set():
-                    async def one():
-                        t0 = time.perf_counter()
-                        await c.get("/api/status")
-                        status_ms.append((time.perf_counter() - t0) * 1e3)
-                    pending.add(asyncio.create_task(one()))
-                    pending = {p for p in pending if not p.done()}
-                    nxt += period
-                    await asyncio.sleep(max(0.0, nxt - time.monotonic()))
-                await asyncio.gather(*pending, return_exceptions=True)
-
             abort_rt_ms: list[float] = []
             runs = [0]
 
@@ -155,33 +191,20 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                     abort_rt_ms.append((time.perf_counter() - t0) * 1e3)
                     await asyncio.sleep(0.1)
 
-            suction: dict = {}
-
-            async def suction_job():
-                if png is None:
-                    return
-                await asyncio.sleep(1.0)
-                t0 = time.perf_counter()
-                r = await c.post("/api/suction/image", files={"file": ("scene4k.png", png, "image/png")})
-                suction["bytes"] = len(png)
-                suction["upload_status"] = r.status_code
-                suction["upload_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
-                if r.status_code == 201:
-                    iid = r.json()["image_id"]
-                    t0 = time.perf_counter()
-                    r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": seed})
-                    suction["plan_status"] = r.status_code
-                    suction["plan_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
-                if r.status_code != 200:
-                    suction["plan_detail"] = r.json().get("detail")
-
             st0 = (await c.get("/api/status")).json()["loop"]
             clients = [asyncio.create_task(ws_client(i)) for i in range(args.clients)]
-            tasks = clients + [asyncio.create_task(status_load()), asyncio.create_task(run_driver()),
-                               asyncio.create_task(suction_job())]
+            tasks = clients + [asyncio.create_task(run_driver())]
+            # status polling and the 4K upload + plan come from another process: their client-side
+            # work (httpx, multipart encoding) must not delay this process's telemetry receivers
+            mp = multiprocessing.get_context("spawn")
+            results = mp.Queue()
+            load = mp.Process(target=_load_process, args=(base, args.status_rps, args.duration, png, seed, results))
+            load.start()
             await asyncio.sleep(args.duration)
             stop.set()
             await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 30.0)
+            status_ms, suction = await asyncio.get_running_loop().run_in_executor(None, results.get, True, 120.0)
+            load.join(10)
             st1 = (await c.get("/api/status")).json()["loop"]
             await c.post("/api/abort", json={"reason": "bench end"})
         periods = [t["loop"]["period_ms"] for t in ticks if t["loop"]["period_ms"] is not None]
