@@ -134,7 +134,6 @@ class MarkerTracker:
         self._prev_r_px: dict[str, float] = {}
         self._misses: dict[str, int] = {}
         self.max_roi_misses = 3
-        self._last_blobs = 0
 
     def reset(self) -> None:
         self._misses.clear()
