@@ -1,6 +1,7 @@
 """App factory: ``create_app(config, *, rig=None)`` -> FastAPI with the control loop in its lifespan."""
 from __future__ import annotations
 
+import asyncio
 import concurrent.futures
 import contextlib
 from pathlib import Path
@@ -120,6 +121,18 @@ def make_rig(config: ServerConfig):
                         threaded_camera=True)
 
 
+def _background_thread() -> None:
+    """Executor threads (image decode, plan bookkeeping, endoscope capture): below the event
+    loop that serves telemetry (best effort; Linux nice is per thread)."""
+    import os
+    import threading
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 5)
+    except (OSError, AttributeError):
+        pass
+
+
 def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | None = None) -> FastAPI:
     config = config.with_token()
     lease = Lease(config.lease_s)
@@ -135,14 +148,19 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
     hub = Hub(config.telemetry_queue)
     loop.publishers.append(hub.publish)
     context = AppContext(config=config, loop=loop, lease=lease, hub=hub,
-                         executor=concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="vertip-plan"))
+                         executor=concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="vertip-plan",
+                                                                         initializer=_background_thread))
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         if config.viser:
             try:
-                from vertip.server.scene import Scene
-                context.scene = Scene(config.geometry, port=config.viser_port, host="127.0.0.1")
+                if remote:  # viser's threads would share this process's GIL with the telemetry fan-out
+                    from vertip.server.scene_process import SceneProcess as Scene
+                else:
+                    from vertip.server.scene import Scene
+                context.scene = await asyncio.get_running_loop().run_in_executor(
+                    None, lambda: Scene(config.geometry, port=config.viser_port, host="127.0.0.1"))
                 context.viser_url = context.scene.url
                 loop.tick_listeners.append(context.scene.push_tick)
             except Exception as exc:  # the console works without the 3-D view; say why

@@ -110,6 +110,8 @@ class _Outbox:
                 msg = self.q.popleft()
                 if msg[0] == "tick":
                     self.ticks_queued -= 1
+            if msg[0] == "tick":  # when it left: splits the tick->API latency into send wait and pipe
+                msg = (*msg, time.time())
             try:
                 self.conn.send(msg)
             except (OSError, EOFError, BrokenPipeError):
@@ -132,7 +134,7 @@ def child_main(config: ServerConfig, conn) -> None:
     import os
     import sys
 
-    sys.setswitchinterval(0.001)  # the outbox/command/camera threads hand the GIL back quickly
+    sys.setswitchinterval(0.0002)  # the outbox/command/camera threads hand the GIL back quickly
     if config.control_nice is not None:  # every thread of this process (they inherit it): a thread
         try:  # holding the GIL the control thread waits for must get the CPU soon too
             os.setpriority(os.PRIO_PROCESS, 0, int(config.control_nice))
@@ -229,6 +231,8 @@ class RemoteLoop:
         self.publishers: list[Callable[[str, dict[str, Any]], None]] = []
         self.tick_listeners: list[Callable[[dict[str, Any]], None]] = []
         self._stats: dict[str, Any] = {"rate_hz": config.rate_hz}
+        self._arrival_ms: collections.deque[float] = collections.deque(maxlen=4000)  # tick start -> here
+        self._outbox_ms: collections.deque[float] = collections.deque(maxlen=4000)  # tick start -> sent
         self._ids = itertools.count(1)
         self._pending: dict[int, concurrent.futures.Future] = {}
         self._send_lock = threading.Lock()
@@ -250,7 +254,12 @@ class RemoteLoop:
         return None if self._proc is None else self._proc.pid
 
     def loop_stats(self) -> dict[str, Any]:
-        return {**self._stats, "control_pid": self.pid}
+        def pct(d, q):
+            a = np.asarray(list(d), float)
+            return round(float(np.percentile(a, q)), 3) if a.size else None
+        return {**self._stats, "control_pid": self.pid,
+                "tick_to_api_ms_p50": pct(self._arrival_ms, 50), "tick_to_api_ms_p99": pct(self._arrival_ms, 99),
+                "tick_to_sent_ms_p50": pct(self._outbox_ms, 50), "tick_to_sent_ms_p99": pct(self._outbox_ms, 99)}
 
     def run_info(self, run_id: str) -> dict[str, Any] | None:
         return self.run_infos.get(run_id)
@@ -340,7 +349,10 @@ class RemoteLoop:
                 continue
             kind = msg[0]
             if kind == "tick":
-                _, text, tick, snap, infos, stats = msg
+                _, text, tick, snap, infos, stats, t_sent = msg
+                now = time.time()
+                self._arrival_ms.append((now - tick["wall_s"]) * 1e3)
+                self._outbox_ms.append((t_sent - tick["wall_s"]) * 1e3)
                 self._merge(snap, infos, stats)
                 for ev in tick.get("events", ()):
                     self.events.append(ev)

@@ -88,6 +88,7 @@ class ControlLoop:
         self.events = collections.deque(maxlen=200)
         self.periods_ms = collections.deque(maxlen=2000)
         self.computes_ms = collections.deque(maxlen=2000)
+        self.compute_cpu_ms = collections.deque(maxlen=2000)
         self.overruns = 0
         self.missed_ticks = 0
         self.abort_latency_ms = collections.deque(maxlen=2000)
@@ -239,7 +240,7 @@ class ControlLoop:
 
     # ---------------------------------------------------------------- one tick
     def tick_sync(self, now: float) -> tuple[str, dict[str, Any]]:
-        c0 = time.perf_counter()
+        c0, cpu0 = time.perf_counter(), time.thread_time()
         self._wall_start = time.time()
         dt = self.cfg.period_s
         self.tick_n += 1
@@ -252,6 +253,7 @@ class ControlLoop:
         desired, out = self._act(now, dt)
         compute_ms = (time.perf_counter() - c0) * 1e3
         self.computes_ms.append(compute_ms)
+        self.compute_cpu_ms.append((time.thread_time() - cpu0) * 1e3)  # wall - CPU = waiting (GIL, CPU)
         overrun = compute_ms > 1e3 * dt * 0.8
         if overrun:
             self.overruns += 1
@@ -792,6 +794,7 @@ class ControlLoop:
     def loop_stats(self) -> dict[str, Any]:
         p = np.asarray(self.periods_ms, float)
         c = np.asarray(self.computes_ms, float)
+        cc = np.asarray(self.compute_cpu_ms, float)
         pct = lambda a, q: float(np.percentile(a, q)) if a.size else None
         a = np.asarray(self.abort_latency_ms, float)
         err = np.abs(p - 1e3 * self.cfg.period_s)
@@ -800,7 +803,8 @@ class ControlLoop:
                 "abort_ticks_max": max(self.abort_ticks) if self.abort_ticks else None,
                 "ticks": self.tick_n,
                 "period_ms_max": float(p.max()) if p.size else None, "compute_ms_p50": pct(c, 50),
-                "compute_ms_p99": pct(c, 99), "overruns": self.overruns, "missed_ticks": self.missed_ticks,
+                "compute_ms_p99": pct(c, 99), "compute_cpu_ms_p50": pct(cc, 50), "compute_cpu_ms_p99": pct(cc, 99),
+                "overruns": self.overruns, "missed_ticks": self.missed_ticks,
                 "scheduling": self.scheduling}
 
 

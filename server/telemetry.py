@@ -6,7 +6,11 @@ growing memory or delaying anyone else.
 from __future__ import annotations
 
 import asyncio
+import collections
+import time
 from typing import Any
+
+import numpy as np
 
 
 class Hub:
@@ -15,6 +19,8 @@ class Hub:
         self.clients: set[asyncio.Queue] = set()
         self.dropped = 0
         self.sent = 0
+        # tick start (wall_s) -> message handed to a client's socket, ms: what this server adds
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=4000)
 
     def subscribe(self) -> asyncio.Queue:
         q: asyncio.Queue = asyncio.Queue(self.queue_size)
@@ -24,7 +30,9 @@ class Hub:
     def unsubscribe(self, q: asyncio.Queue) -> None:
         self.clients.discard(q)
 
-    def publish(self, text: str, _tick: Any = None) -> None:
+    def publish(self, text: str, tick: Any = None) -> None:
+        wall_s = tick.get("wall_s") if isinstance(tick, dict) else None
+        item = (text, wall_s)
         for q in list(self.clients):
             if q.full():
                 try:
@@ -32,5 +40,16 @@ class Hub:
                     self.dropped += 1
                 except asyncio.QueueEmpty:
                     pass
-            q.put_nowait(text)
+            q.put_nowait(item)
             self.sent += 1
+
+    def delivered(self, wall_s: float | None) -> None:
+        """A client's socket took a message of the tick that started at ``wall_s``."""
+        if wall_s is not None:
+            self.latency_ms.append((time.time() - wall_s) * 1e3)
+
+    def stats(self) -> dict[str, Any]:
+        lat = np.asarray(list(self.latency_ms), float)
+        pct = lambda q: round(float(np.percentile(lat, q)), 3) if lat.size else None
+        return {"clients": len(self.clients), "sent": self.sent, "dropped": self.dropped,
+                "server_latency_ms_p50": pct(50), "server_latency_ms_p99": pct(99)}

@@ -23,6 +23,7 @@ async def health(c: AppContext = Depends(ctx)):
 def full_status(c: AppContext, snap: dict | None = None) -> dict:
     snap = dict(snap if snap is not None else c.loop.snapshot)
     snap["loop"] = c.loop.loop_stats()
+    snap["telemetry"] = c.hub.stats()
     snap["control"] = {"holder": c.lease.holder(), "lease_s": c.lease.lease_s}
     snap["viser_url"] = c.viser_url
     snap["events"] = list(c.loop.events)[-20:]

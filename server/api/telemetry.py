@@ -28,7 +28,9 @@ async def telemetry(ws: WebSocket):
 
     async def pump_out():
         while True:
-            await ws.send_text(await q.get())
+            text, wall_s = await q.get()
+            await ws.send_text(text)
+            c.hub.delivered(wall_s)
 
     async def pump_in():
         while True:

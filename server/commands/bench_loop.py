@@ -39,6 +39,16 @@ def _pct(a, q):
     return round(float(np.percentile(a, q)), 3) if a.size else None
 
 
+def _split_by_window(lat_ms, at_s, window) -> dict:
+    """Telemetry latency p99 while the 4K upload + plan ran, and outside that window."""
+    if not window or window[1] is None:
+        return {}
+    lat, at = np.asarray(lat_ms, float), np.asarray(at_s, float)
+    inside = (at >= window[0]) & (at <= window[1])
+    return {"p99_during_suction": _pct(lat[inside], 99), "p99_outside_suction": _pct(lat[~inside], 99),
+            "suction_window_s": round(window[1] - window[0], 3)}
+
+
 def _png_4k() -> tuple[bytes, list[float]]:
     """A generated 4K endoscope scene and a seed pixel inside its first blood pool."""
     import cv2
@@ -103,6 +113,7 @@ async def _load(base: str, rps: float, duration_s: float, png: bytes | None, see
                 return
             await asyncio.sleep(1.0)
             t0 = time.perf_counter()
+            suction["window_wall_s"] = [time.time(), None]
             r = await c.post("/api/suction/image", files={"file": ("scene4k.png", png, "image/png")})
             suction["bytes"] = len(png)
             suction["upload_status"] = r.status_code
@@ -115,12 +126,20 @@ async def _load(base: str, rps: float, duration_s: float, png: bytes | None, see
                 suction["plan_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
             if r.status_code != 200:
                 suction["plan_detail"] = r.json().get("detail")
+            suction["window_wall_s"][1] = time.time()
 
         await asyncio.gather(status_load(), suction_job())
     return status_ms, suction
 
 
+LOAD_NICE = 5  # the load generator yields the CPU to the telemetry receivers (the instrument)
+
+
 def _load_process(base, rps, duration_s, png, seed, results) -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, LOAD_NICE)
+    except OSError:
+        pass
     results.put(asyncio.run(_load(base, rps, duration_s, png, seed)))
 
 
@@ -145,6 +164,7 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                 await asyncio.sleep(0.05)
             stop = asyncio.Event()
             lat_ms: list[float] = []
+            lat_at: list[float] = []
             ticks: list[dict] = []
             gaps = [0]
 
@@ -167,6 +187,7 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                             if m.get("type") != "tick" or m.get("replay"):
                                 continue
                         lat_ms.append((t_recv - m["wall_s"]) * 1e3)
+                        lat_at.append(t_recv)
                         if last is not None and m["tick"] > last + 1:
                             gaps[0] += m["tick"] - last - 1
                         last = m["tick"]
@@ -205,7 +226,8 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
             await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 30.0)
             status_ms, suction = await asyncio.get_running_loop().run_in_executor(None, results.get, True, 120.0)
             load.join(10)
-            st1 = (await c.get("/api/status")).json()["loop"]
+            st1_full = (await c.get("/api/status")).json()
+            st1 = st1_full["loop"]
             await c.post("/api/abort", json={"reason": "bench end"})
         periods = [t["loop"]["period_ms"] for t in ticks if t["loop"]["period_ms"] is not None]
         compute = [t["loop"]["compute_ms"] for t in ticks]
@@ -217,7 +239,10 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                           "max": round(max(periods), 3) if periods else None},
             "period_error_ms": {"p99": _pct(err, 99), "max": round(float(err.max()), 3) if err.size else None},
             "server_loop_stats": {k: st1.get(k) for k in ("period_ms_p50", "period_ms_p99", "period_err_ms_p99",
-                                                          "period_ms_max", "compute_ms_p50", "compute_ms_p99")},
+                                                          "period_ms_max", "compute_ms_p50", "compute_ms_p99",
+                                                          "compute_cpu_ms_p50", "compute_cpu_ms_p99", "tick_to_sent_ms_p50", "tick_to_sent_ms_p99",
+                                                          "tick_to_api_ms_p50",
+                                                          "tick_to_api_ms_p99", "scheduling")},
             "missed_ticks": st1["missed_ticks"] - st0["missed_ticks"],
             "overruns": st1["overruns"] - st0["overruns"],
             "compute_ms": {"p50": _pct(compute, 50), "p99": _pct(compute, 99),
@@ -227,7 +252,9 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
                                  "n": len(abort_rt_ms), "tick_ms": round(nominal, 3),
                                  "ticks_to_apply_max": st1.get("abort_ticks_max")},
             "telemetry_latency_ms": {"p50": _pct(lat_ms, 50), "p99": _pct(lat_ms, 99), "n": len(lat_ms),
-                                     "clients": args.clients, "gaps_ticks": gaps[0]},
+                                     "clients": args.clients, "gaps_ticks": gaps[0],
+                                     **_split_by_window(lat_ms, lat_at, (suction or {}).get("window_wall_s"))},
+            "server_telemetry": st1_full.get("telemetry"),
             "status_requests": {"n": len(status_ms), "p50_ms": _pct(status_ms, 50), "p99_ms": _pct(status_ms, 99)},
             "runs_started": runs[0],
             "suction": suction or None,
@@ -256,6 +283,7 @@ def run(args) -> dict:
     png, seed = (None, None) if args.no_suction else _png_4k()
     results = [asyncio.run(_bench_rate(r, args, png, seed)) for r in rates]
     return {"bench": "loop", "duration_s_per_rate": args.duration, "cpus": os.cpu_count(),
+            "load_generator_nice": LOAD_NICE,
             "load_average_1min_before": load0, "load_average_1min_after": os.getloadavg()[0],
             "note": "numbers are only meaningful on an otherwise idle machine (load average well below cpus)",
             "results": results}

@@ -58,6 +58,7 @@ async def serve(config: ServerConfig, *, ready=None) -> None:
     sock.bind((config.host, config.port))
     port = sock.getsockname()[1]
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ws="websockets-sansio", lifespan="on",
+                                        ws_per_message_deflate=False,  # 20 clients x every tick: not worth the CPU
                                         timeout_keep_alive=30))
     task = asyncio.create_task(server.serve(sockets=[sock]))
     while not server.started and not task.done():
