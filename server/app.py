@@ -36,9 +36,11 @@ class BodyLimit:
         cap = self.upload_max if scope["path"] in UPLOAD_PATHS else self.max_bytes
         headers = dict(scope.get("headers") or [])
         cl = headers.get(b"content-length")
-        too_big = JSONResponse({"error": "too_large", "field": None,
-                                "detail": f"request body is over the {cap}-byte limit for {scope['path']}"},
-                               status_code=413)
+
+        def too_big(*a):  # built only when needed (this runs on every request)
+            return JSONResponse({"error": "too_large", "field": None,
+                                 "detail": f"request body is over the {cap}-byte limit for {scope['path']}"},
+                                status_code=413)(*a)
         if cl is not None:
             try:
                 if int(cl) > cap:

@@ -45,6 +45,11 @@ def _scene_main(geometry: RobotGeometry, host: str, port: int, conn) -> None:
             break
         if msg[0] == "stop":
             break
+        if msg[0] == "stats":
+            conn.send(("stats", {"updates": scene.updates, "viewers": scene.viewer_count(),
+                                 "trace_points": len(scene.trace), "planned": scene.planned_h is not None,
+                                 "suction": scene.suction_h is not None}))
+            continue
         try:
             calls[msg[0]](*msg[1], **msg[2])
         except Exception:  # a bad update must never kill the view
@@ -75,6 +80,7 @@ class SceneProcess:
         self._tick: dict[str, Any] | None = None
         self._cmds: deque = deque()
         self._lock = threading.Lock()
+        self._rx_lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = False
         self.sent_ticks = 0
@@ -127,6 +133,14 @@ class SceneProcess:
             if self._tick is not None:  # a newer tick came in before its slot: wake up for it
                 time.sleep(max(0.0, self.period_s - (time.monotonic() - last)))
                 self._wake.set()
+
+    def stats(self, timeout_s: float = 5.0) -> dict[str, Any]:
+        """What the scene process has drawn (sent after every update queued before this call)."""
+        with self._rx_lock:
+            self._call("stats")
+            if not self._conn.poll(timeout_s):
+                raise TimeoutError("the scene process did not answer")
+            return self._conn.recv()[1]
 
     def alive(self) -> bool:
         return self._proc.is_alive()

@@ -44,3 +44,35 @@ def test_scene_updates_live_and_has_no_controls(tmp_path):
             assert len(scene.trace) > 2 and scene.planned_h is not None
             assert not scene.server.gui._gui_input_handle_from_uuid  # no GUI inputs: nothing in viser moves the robot
     asyncio.run(main())
+
+
+def test_scene_process_draws_coalesced_ticks_and_exits_with_its_owner():
+    import time
+    import urllib.request
+
+    from vertip.server.scene_process import SceneProcess
+
+    g = DEFAULT_GEOMETRY
+    sp = SceneProcess(g, port=0, max_hz=20.0)
+    try:
+        assert sp.url.startswith("http://127.0.0.1:") and sp.alive()
+        assert b"<html" in urllib.request.urlopen(sp.url, timeout=10).read(2000).lower()
+        sp.set_planned_path(np.array([[0.0, 0.0, 170.0], [10.0, 0.0, 170.0], [10.0, 10.0, 170.0]]))
+        sp.set_suction(np.array([[0.0, 0.0, 170.0], [5.0, 5.0, 170.0]]), np.zeros((4, 3)))
+        t0 = time.monotonic()
+        pushed = 0
+        while time.monotonic() - t0 < 1.0:  # a 500 Hz producer: the proxy never blocks it
+            psi = [0.3 + 0.2 * np.sin(pushed / 50), 0.2, 0.4, 0.2 + np.pi]
+            tip = forward(g, np.asarray(psi), 5.0).tip_mm
+            sp.push_tick({"psi_rad": psi, "h_mm": 5.0, "tip_mm": list(tip), "desired_tip_mm": list(tip),
+                          "seg_tips_mm": [list(tip), list(tip)]})
+            pushed += 1
+            time.sleep(0.002)
+        time.sleep(0.2)
+        st = sp.stats()
+        assert st["planned"] and st["suction"]
+        assert 5 <= sp.sent_ticks <= 25 < pushed  # coalesced to the newest, at most ~max_hz
+        assert st["updates"] >= 2 and st["trace_points"] >= 2
+    finally:
+        sp.close()
+    assert not sp.alive()
