@@ -123,6 +123,12 @@ def make_rig(config: ServerConfig):
                         threaded_camera=True)
 
 
+def _warm_imports() -> None:
+    import vertip.core.suction  # noqa: F401
+    import vertip.core.suction.image  # noqa: F401
+    import vertip.server.suction_adapter  # noqa: F401
+
+
 def _background_thread() -> None:
     """Executor threads (image decode, plan bookkeeping, endoscope capture): below the event
     loop that serves telemetry (best effort; Linux nice is per thread)."""
@@ -178,6 +184,9 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(config.control_nice) // 2)
             except (OSError, AttributeError):
                 pass
+        # The suction stack (scipy...) takes ~1.5 s of GIL-heavy imports: pay it before serving,
+        # not inside the first upload while telemetry is streaming.
+        await asyncio.get_running_loop().run_in_executor(None, _warm_imports)
         await loop.start()
         try:
             yield

@@ -76,6 +76,7 @@ def _background_priority() -> None:
         os._exit(0)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    import vertip.server.suction_adapter  # noqa: F401  (warm: the first plan should not pay the imports)
 
 
 async def run_planner(c: AppContext, fn, *args):
