@@ -652,6 +652,13 @@ class ControlLoop:
         run.log_sample(ref, tip, None if self.tip_state is None else self.tip_state.tip_angle_deg)
         self._tick_run = (run.run_id, run.trial, "track", run.t_run_s, tip is not None)
         run.t_run_s += dt
+        cleared = spec.meta.get("stop_when_cleared")
+        removed = run.extra.get("fraction_removed")  # written by whatever measures the blood (sim pool)
+        if cleared is not None and removed is not None and removed >= cleared:
+            self._end_run("done", f"region clear: {100 * removed:.1f} % of the blood removed "
+                                  f"at {run.t_run_s:.1f} of {spec.duration_s:.1f} s")
+            self.state = check(State.RUNNING, R.FINISH).next_state
+            return ref, out
         if run.t_run_s > spec.duration_s + 1e-9:
             if run.trial < spec.trials:
                 run.trial += 1

@@ -79,4 +79,7 @@ class SuctionStartRequest(Strict):
     flow_ml_min: Optional[float] = Field(None, gt=0.0, le=1000.0)
     depth_mm: Optional[float] = Field(None, ge=0.0, le=10.0)
     speed_mm_s: Optional[float] = Field(None, gt=0.0, le=30.0)
+    # finish (pump off) once this fraction of the region's blood is gone, where the rig measures it
+    # (the simulator's pool); None = follow the whole path. Where nothing measures it: the whole path.
+    stop_when_cleared: Optional[float] = Field(0.98, gt=0.0, le=1.0)
     origin: Literal["api", "browser"] = "api"

@@ -91,4 +91,5 @@ def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any
                    loop="closed", origin=body.origin, client_id=client_id, pump=True, pump_schedule=sucking,
                    meta={"plan": {k: plan_d.get(k) for k in ("plan_id", "image_id", "area_mm2", "coverage",
                                                              "reachable_fraction", "path_length_mm", "est_time_s")},
-                         "flow_ml_min": float(req.flow_ml_min), "depth_mm": float(req.depth_mm)})
+                         "flow_ml_min": float(req.flow_ml_min), "depth_mm": float(req.depth_mm),
+                         "stop_when_cleared": getattr(body, "stop_when_cleared", None)})

@@ -91,6 +91,23 @@ def test_simulated_capture_plan_and_suction_run(tmp_path):
                     break
                 await asyncio.sleep(0.05)
             assert info["state"] == "done" and pump_seen
-            assert info["suction"]["fraction_removed"] > 0.5
-            assert (await c.get("/api/status")).json()["pump_on"] is False
+            assert info["suction"]["fraction_removed"] >= 0.98  # default: finish once the region is clear
+            assert info["t_s"] < info["duration_s"]  # ... before the path's end: no sucking air
+            st = (await c.get("/api/status")).json()
+            assert st["pump_on"] is False
+            assert any("region clear" in e["message"] for e in st["events"])
+            # None: follow the whole path even when clear
+            pool.refill()
+            r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"], "speed_mm_s": 30,
+                                                         "stop_when_cleared": None})
+            assert r.status_code == 201, r.text
+            rid = r.json()["run_id"]
+            for _ in range(600):
+                info = (await c.get(f"/api/runs/{rid}")).json()
+                if info["state"] != "running":
+                    break
+                await asyncio.sleep(0.05)
+            assert info["state"] == "done" and info["t_s"] >= info["duration_s"] - 0.1
+            r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"], "stop_when_cleared": 1.5})
+            assert r.status_code == 422 and "stop_when_cleared" in r.text
     asyncio.run(main())
