@@ -183,3 +183,24 @@ def test_remote_loop_fault_on_death_fails_pending_requests():
         fut.result(0)
     with pytest.raises(Exception, match="not running"):
         rl.submit("abort").result(0)
+
+
+def test_silent_browser_pauses_its_run_across_the_process_boundary(console):
+    """The lease lives in the API process, the pause decision in the control process."""
+    proc, c, _ = console
+    browser = {"X-Client-Id": "browser-1"}
+    assert c.post("/api/control/acquire", json={"client_id": "browser-1"}, headers=browser).status_code == 200
+    assert c.post("/api/enable", headers=browser).status_code == 200
+    assert c.post("/api/home", headers=browser).status_code == 200
+    _wait(c, lambda s: s["state"] == "READY")
+    r = c.post("/api/runs", json={"name": "oval", "duration_s": 20.0, "origin": "browser"}, headers=browser)
+    assert r.status_code == 201, r.text
+    t0 = time.monotonic()
+    for _ in range(5):  # heartbeats keep it running
+        time.sleep(0.3)
+        c.get("/api/status", headers=browser)
+    assert c.get("/api/status").json()["state"] == "RUNNING"
+    t1 = time.monotonic()  # now silent: paused after ~1 s (browser_silence_s), long before the lease lapses
+    st = _wait(c, lambda s: s["state"] == "PAUSED", 5.0)
+    assert 0.8 < time.monotonic() - t1 < 2.5 and time.monotonic() - t0 > 1.5
+    assert not st["pump_on"] and any("silent" in e["message"] for e in st["events"])
