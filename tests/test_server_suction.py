@@ -111,3 +111,28 @@ def test_simulated_capture_plan_and_suction_run(tmp_path):
             r = await c.post("/api/suction/start", json={"plan_id": plan["plan_id"], "stop_when_cleared": 1.5})
             assert r.status_code == 422 and "stop_when_cleared" in r.text
     asyncio.run(main())
+
+
+def test_big_image_goes_to_the_planner_process_through_shared_memory(tmp_path):
+    import os
+
+    sc = make_scene(3, size=(1600, 1200))  # 5.8 MB RGB: over the sharing threshold
+    m = sc.pool_masks[0]
+    ys, xs = np.nonzero(m)
+    seed = [float(xs[len(xs) // 2]), float(ys[len(ys) // 2])]
+    ok, png = cv2.imencode(".png", cv2.cvtColor(sc.image_rgb, cv2.COLOR_RGB2BGR))
+
+    async def main():
+        async with running_sim_app(tmp_path, planner_process=True) as c:
+            r = await c.post("/api/suction/image", files={"file": ("big.png", png.tobytes(), "image/png")})
+            assert r.status_code == 201, r.text
+            im = c.app.state.ctx.suction.images[r.json()["image_id"]]
+            name = im["shared"].spec()[0]
+            assert os.path.exists(f"/dev/shm/{name}")
+            r = await c.post("/api/suction/plan", json={"image_id": r.json()["image_id"], "seed_px": seed})
+            assert r.status_code == 200, r.text
+            assert r.json()["coverage"] > 0.9 and len(r.json()["path_px"]) > 10
+            return name
+
+    name = asyncio.run(main())
+    assert not os.path.exists(f"/dev/shm/{name}")  # unlinked when the console stopped

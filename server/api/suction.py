@@ -24,6 +24,63 @@ from vertip.server.models import CalibrationRequest, PlanRequest, SuctionStartRe
 router = APIRouter(prefix="/api/suction", tags=["suction"], dependencies=[Depends(require_token)])
 _ids = itertools.count(1)
 MAX_IMAGES = 16
+SHARE_BYTES = 4_000_000  # images this big go to the planner through shared memory, not a pickle
+
+
+class SharedImage:
+    """An RGB image in shared memory: the planner process maps it by name instead of receiving
+    a pickled copy (25 MB for 4K: ~35 ms of GIL held in this process, stalling telemetry)."""
+
+    def __init__(self, rgb: np.ndarray):
+        from multiprocessing import shared_memory
+
+        self.shm = shared_memory.SharedMemory(create=True, size=max(1, rgb.nbytes))
+        self.array = np.ndarray(rgb.shape, rgb.dtype, buffer=self.shm.buf)
+        np.copyto(self.array, rgb)
+
+    def spec(self) -> tuple[str, tuple[int, ...], str]:
+        return self.shm.name, tuple(self.array.shape), self.array.dtype.str
+
+    def release(self) -> None:
+        """Unlink now (mappings stay valid); unmap once no view of it is left."""
+        try:
+            self.shm.unlink()
+        except FileNotFoundError:
+            pass
+        try:
+            self.shm.close()
+        except BufferError:  # a request still holds a view: the mapping goes with the last one
+            pass
+
+
+def plan_from_shared(geometry, spec: tuple, calibration: Any, body: Any) -> dict[str, Any]:
+    """Planner process: map the API's shared image, copy it out, plan."""
+    from multiprocessing import resource_tracker, shared_memory
+
+    from vertip.server.suction_adapter import make_plan
+
+    name, shape, dtype = spec
+    shm = shared_memory.SharedMemory(name=name)
+    try:  # owned (and unlinked) by the API process, not by this worker
+        resource_tracker.unregister(shm._name, "shared_memory")
+    except Exception:
+        pass
+    try:
+        rgb = np.array(np.ndarray(shape, np.dtype(dtype), buffer=shm.buf))
+    finally:
+        shm.close()
+    return make_plan(geometry, {"rgb": rgb, "calibration": calibration}, body)
+
+
+async def plan_image(c: AppContext, im: dict[str, Any], body: Any) -> dict[str, Any]:
+    import concurrent.futures
+
+    from vertip.server.suction_adapter import make_plan
+
+    await run_planner(c, None)  # make sure the planner exists to know what it is
+    if im.get("shared") is not None and isinstance(c.planner, concurrent.futures.ProcessPoolExecutor):
+        return await run_planner(c, plan_from_shared, c.config.geometry, im["shared"].spec(), im["calibration"], body)
+    return await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, body)
 
 
 @dataclass
@@ -33,10 +90,20 @@ class Store:
 
     def add_image(self, rgb: np.ndarray, source: str, calibration: Any = None) -> str:
         iid = f"i{next(_ids)}"
-        self.images[iid] = {"rgb": rgb, "source": source, "calibration": calibration}
+        shared = SharedImage(rgb) if rgb.nbytes >= SHARE_BYTES else None
+        self.images[iid] = {"rgb": rgb if shared is None else shared.array, "source": source,
+                            "calibration": calibration, "shared": shared}
         while len(self.images) > MAX_IMAGES:
-            self.images.pop(next(iter(self.images)))
+            old = self.images.pop(next(iter(self.images)))
+            if old["shared"] is not None:
+                old["shared"].release()
         return iid
+
+    def close(self) -> None:
+        for im in self.images.values():
+            if im["shared"] is not None:
+                im["shared"].release()
+        self.images.clear()
 
     def image(self, iid: str) -> dict[str, Any]:
         im = self.images.get(iid)
@@ -93,6 +160,8 @@ async def run_planner(c: AppContext, fn, *args):
                                                                initializer=_background_priority)
         except Exception:
             c.planner = c.executor
+    if fn is None:
+        return None
     return await asyncio.get_running_loop().run_in_executor(c.planner, fn, *args)
 
 
@@ -203,10 +272,9 @@ async def calibration(body: CalibrationRequest, c: AppContext = Depends(ctx), _=
 
 @router.post("/plan")
 async def plan(body: PlanRequest, c: AppContext = Depends(ctx)):
-    from vertip.server.suction_adapter import make_plan
     s = store(c)
     im = s.image(body.image_id)
-    plan_d = await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, body)
+    plan_d = await plan_image(c, im, body)
     pid = f"s{next(_ids)}"
     plan_d["plan_id"], plan_d["image_id"] = pid, body.image_id
     s.plans[pid] = plan_d
@@ -233,16 +301,15 @@ def _jsonable(o):
 
 @router.post("/start", status_code=201)
 async def start(body: SuctionStartRequest, c: AppContext = Depends(ctx), client_id: str = Depends(require_control)):
-    from vertip.server.suction_adapter import make_suction_spec
     from vertip.server.states import Request as Req
-    from vertip.server.suction_adapter import make_plan, needs_replan
+    from vertip.server.suction_adapter import make_suction_spec, needs_replan
     s = store(c)
     plan_d = s.plan(body.plan_id)
     changes = needs_replan(plan_d, body)
     if changes:  # level following depends on flow, depth and speed: redo the plan with them
         req = plan_d["_request"].model_copy(update=changes)
         im = s.image(plan_d["image_id"])
-        new = await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, req)
+        new = await plan_image(c, im, req)
         new["plan_id"], new["image_id"] = plan_d["plan_id"], plan_d["image_id"]
         s.plans[plan_d["plan_id"]] = plan_d = new
     spec = make_suction_spec(c.config.geometry, plan_d, body, client_id)
