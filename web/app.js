@@ -256,7 +256,7 @@ class Console {
     const loop = this.status && this.status.loop;
     const p99 = loop && loop.period_ms_p99 != null ? ` · p99 ${loop.period_ms_p99.toFixed(1)} ms` : "";
     $("rate").textContent = `${health === "ok" ? rate.toFixed(1) : "—"} Hz${p99}`;
-    $("rate").title = `Loop rate measured from the telemetry; server loop ${loop ? `${loop.rate_hz} Hz nominal, period p50 ${fmtNum(loop.period_ms_p50, 1)} ms, overruns ${loop.overruns}, missed ticks ${loop.missed_ticks}` : "unknown"}; ticks dropped for this browser: ${this.dropped || 0}`;
+    $("rate").title = `Loop rate measured from the telemetry; server loop ${loop ? `${loop.rate_hz} Hz nominal, period p50 ${fmtNum(loop.period_ms_p50, 1)} ms, overruns ${loop.overruns}, missed ticks ${loop.missed_ticks}, scheduling ${loop.scheduling || "?"}${loop.control_pid ? `, control process ${loop.control_pid}` : ", in-process"}` : "unknown"}; ticks dropped for this browser: ${this.dropped || 0}`;
     const t = this.tick;
     $("tip").textContent = t && t.tip_mm ? `tip ${fmtVec(t.tip_mm)} mm` : "tip —";
     if (t) {
