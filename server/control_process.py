@@ -242,6 +242,7 @@ class RemoteLoop:
         self._dead: str | None = None
         self._stopping = False
         self._ready = threading.Event()
+        self._last_tick_at = time.monotonic()
         self.shutdown_errors: list[str] = []
 
     # ---------------------------------------------------------------- reads
@@ -313,6 +314,9 @@ class RemoteLoop:
         ok = await self._aloop.run_in_executor(None, self._ready.wait, 60.0)
         if not ok:
             self._die("the control process did not start within 60 s")
+            self._proc.kill()
+        self._last_tick_at = time.monotonic()
+        threading.Thread(target=self._watchdog, name="vertip-control-watchdog", daemon=True).start()
 
     async def stop(self) -> None:
         self._stopping = True
@@ -326,6 +330,24 @@ class RemoteLoop:
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(2.0)
+
+    def stall_limit_s(self) -> float:
+        return max(1.0, 20.0 * self.cfg.period_s)
+
+    def _watchdog(self) -> None:
+        """A control process that is alive but stopped ticking (hung, stopped, starved) is a
+        fault too: kill it, so the OS closes its ports and the devices fall back to their own
+        safe behaviour (servos hold, the slide controller resets), and show why."""
+        while self._dead is None and not self._stopping:
+            time.sleep(0.1)
+            quiet = time.monotonic() - self._last_tick_at
+            if quiet > self.stall_limit_s() and self._dead is None and not self._stopping:
+                self._die(f"the control process stopped ticking ({quiet:.1f} s without a tick); it was killed")
+                try:
+                    self._proc.kill()
+                except Exception:
+                    pass
+                return
 
     def _lease_feed(self) -> None:
         """Tell the child who holds control and how long they have been silent (10 Hz)."""
@@ -350,6 +372,7 @@ class RemoteLoop:
             kind = msg[0]
             if kind == "tick":
                 _, text, tick, snap, infos, stats, t_sent = msg
+                self._last_tick_at = time.monotonic()
                 now = time.time()
                 self._arrival_ms.append((now - tick["wall_s"]) * 1e3)
                 self._outbox_ms.append((t_sent - tick["wall_s"]) * 1e3)

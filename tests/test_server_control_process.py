@@ -204,3 +204,23 @@ def test_silent_browser_pauses_its_run_across_the_process_boundary(console):
     st = _wait(c, lambda s: s["state"] == "PAUSED", 5.0)
     assert 0.8 < time.monotonic() - t1 < 2.5 and time.monotonic() - t0 > 1.5
     assert not st["pump_on"] and any("silent" in e["message"] for e in st["events"])
+
+
+def test_a_control_process_that_stops_ticking_is_killed_and_shown(console):
+    proc, c, _ = console
+    _ready(c)
+    pid = c.get("/api/status").json()["loop"]["control_pid"]
+    os.kill(pid, signal.SIGSTOP)  # alive but silent (a hang)
+    try:
+        st = _wait(c, lambda s: s["state"] == "FAULT", 10)
+        assert "stopped ticking" in st["fault"]["detail"]
+        t0 = time.monotonic()
+        while _alive(pid):
+            assert time.monotonic() - t0 < 5, "a hung control process must be killed"
+            time.sleep(0.05)
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    assert c.post("/api/enable").status_code in (409, 503)
