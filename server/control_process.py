@@ -135,11 +135,16 @@ def child_main(config: ServerConfig, conn) -> None:
     import sys
 
     sys.setswitchinterval(0.0002)  # the outbox/command/camera threads hand the GIL back quickly
-    if config.control_nice is not None:  # every thread of this process (they inherit it): a thread
-        try:  # holding the GIL the control thread waits for must get the CPU soon too
+    # Every thread of this process inherits what is set here. A thread that holds the GIL the
+    # control thread waits for must not be preempted by the rest of the machine (priority
+    # inversion through the GIL): real-time just below the control thread where permitted
+    # (all of them block on I/O or timers; the kernel's RT throttling still bounds them), else nice.
+    if config.control_nice is not None:
+        try:
             os.setpriority(os.PRIO_PROCESS, 0, int(config.control_nice))
         except OSError:
             pass
+    # (real time is set below, once the imports and the rig set-up are done: they need no priority)
     from vertip.server.app import make_rig
     from vertip.server.pipeline import default_pipeline
     from vertip.server.sim_pool import attach_sim_pool
@@ -154,6 +159,11 @@ def child_main(config: ServerConfig, conn) -> None:
     lease = LeaseMirror()
     loop = ControlLoop(config, rig, pipeline, lease=lease, realtime=True)
     attach_sim_pool(loop)
+    if config.control_rt_priority is not None and hasattr(os, "sched_setscheduler"):
+        try:  # before any thread of ours starts, so they all inherit it
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, int(config.control_rt_priority) - 5)))
+        except (OSError, ValueError):
+            pass
     out = _Outbox(conn)
     stats_at = [0.0]
 

@@ -81,16 +81,6 @@ def recording_path(root: Path, rec_id: str) -> Path:
     return p
 
 
-def _normal_scheduling() -> None:
-    """Best effort: this thread back to the default time-sharing class (Linux threads inherit
-    the scheduling of the thread that started them)."""
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
-
-
 class Recorder:
     """Appends lines to one recording file from a dedicated writer thread.
 
@@ -122,7 +112,6 @@ class Recorder:
             view = view[n:]
 
     def _run(self) -> None:
-        _normal_scheduling()  # started by the control thread: do not inherit its real-time class
         while True:
             chunk = self._q.get()
             if chunk is None:
