@@ -75,7 +75,9 @@ def _start_server(rate_hz: float, rec_dir: str, viser: bool):
     if not viser:
         cmd.append("--no-viser")
     err = open(os.path.join(rec_dir, "server.stderr"), "w")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+    # the console runs at the default priority, as `vertip serve` from a shell would
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                            preexec_fn=lambda: os.setpriority(os.PRIO_PROCESS, 0, 0))
     line = proc.stdout.readline()
     m = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=", line)
     if not m:
@@ -277,13 +279,21 @@ async def _bench_rate(rate_hz: float, args, png: bytes | None, seed: list[float]
     return out
 
 
+RECEIVER_NICE = -5  # the telemetry receivers are the instrument: ahead of the load generator (best effort)
+
+
 def run(args) -> dict:
     rates = [float(r) for r in str(args.rates).split(",") if r.strip()]
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, RECEIVER_NICE)
+        receiver_nice = RECEIVER_NICE
+    except OSError:
+        receiver_nice = os.getpriority(os.PRIO_PROCESS, 0)
     load0 = os.getloadavg()[0]
     png, seed = (None, None) if args.no_suction else _png_4k()
     results = [asyncio.run(_bench_rate(r, args, png, seed)) for r in rates]
     return {"bench": "loop", "duration_s_per_rate": args.duration, "cpus": os.cpu_count(),
-            "load_generator_nice": LOAD_NICE,
+            "load_generator_nice": LOAD_NICE, "receiver_nice": receiver_nice,
             "load_average_1min_before": load0, "load_average_1min_after": os.getloadavg()[0],
             "note": "numbers are only meaningful on an otherwise idle machine (load average well below cpus)",
             "results": results}
