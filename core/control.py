@@ -14,7 +14,9 @@ law="improved" (default): task-space resolved rate with integral action on y = (
   configuration's (precise, biased) with the blue markers' (unbiased, noisy). Feed-forward: the
   reference one tick ahead, an online RLS model of the static plant map (radius, coupling, sag:
   linear in u) inverted, and the nominal viscoelastic lag inverted (deadbeat on the model state).
-  It corrects what the paper's law cannot: segment-length mismatch, base offset, lag.
+  Cable goals: a feed-forward inverse of the cables' friction play and pretension slack, driven by
+  the reference previewed by the lag (noise-free; the feedback cannot make it chatter).
+  It corrects what the paper's law cannot: segment-length mismatch, base offset, lag, cable play.
 
 Discrete time: the paper runs (31) at the camera's 20 Hz with K_P = 0.1 "per tick" (integration
 step included). The continuous gain is k = -ln(1 - K_P) * 20 Hz (2.1 1/s); at any tick dt the gain
@@ -25,7 +27,7 @@ predicted Lyapunov rate (35) we report: V = 1/2 e'K e, V_dot = (1-lambda) e'K ps
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -49,7 +51,7 @@ class ControllerConfig:
     lambda_: float = 0.5
     kp: float | tuple[float, ...] = 0.1  # paper law, per tick at reference_rate_hz (per-axis allowed: 4 values)
     kz: float = 0.1  # paper law slide loop, per tick
-    k_task: float = 0.4  # improved law, per tick
+    k_task: float = 0.35  # improved law, per tick (the cable inverse below leaves less for feedback)
     reference_rate_hz: float = 20.0
     lead_s: float | None = None  # feed-forward lead along ref_vel; None: 0 (paper), one tick (improved)
     lag_inversion: bool | None = None  # invert the nominal body lag (deadbeat on the model); None: improved only
@@ -59,10 +61,17 @@ class ControllerConfig:
     max_correction_rad: float = 0.4  # anti-windup bound per segment on |du|
     max_slide_correction_mm: float = 15.0
     damping: float = 1e-3
-    tangent_bias_tau_s: float = 0.6  # improved law: low-pass of (marker tangent - config tangent)
+    # improved law: low-pass of (marker tangent - config tangent); short: the bias changes with the
+    # configuration (PCC, length mismatch) and the markers' tangent is the better one on the star
+    tangent_bias_tau_s: float = 0.05
     adapt: bool = True  # improved law: online model correction (RLS of u_true ~ M u_cmd_lagged + b)
     adapt_forgetting: float = 0.998
     adapt_prior: float = 50.0  # prior confidence in M = I, b = 0 (larger = slower start)
+    # improved law: feed-forward inverse of the cables' friction play (backlash width) and pretension
+    # slack (deadband half-width); nominal rig values, kept a little under the identified ones. 0: off
+    cable_backlash_mm: float = 0.10
+    cable_slack_mm: float = 0.08
+    slack_smoothing_mm: float = 0.05  # the deadband inverse's step is smoothed over this (tanh)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -78,6 +87,8 @@ class ControllerConfig:
                 raise InvalidInputError(f"{name} must be in (0, 1) (gain per tick), got {v}")
         if not (0 < self.max_age_hold_s <= self.max_age_pause_s):
             raise InvalidInputError("need 0 < max_age_hold_s <= max_age_pause_s")
+        if not (self.cable_backlash_mm >= 0 and self.cable_slack_mm >= 0 and self.slack_smoothing_mm > 0):
+            raise InvalidInputError("cable_backlash_mm, cable_slack_mm must be >= 0, slack_smoothing_mm > 0")
         if not (self.lambda_ > 0 and self.reference_rate_hz > 0):
             raise InvalidInputError("lambda_ and reference_rate_hz must be > 0")
 
@@ -217,6 +228,7 @@ class TipController:
         self.config = config or ControllerConfig()
         self._ik = PointIK(geometry)
         self._fk = TwoSegmentFK(geometry)
+        self._b = geometry.actuation_basis()
         self._kp = np.broadcast_to(np.atleast_1d(np.asarray(self.config.kp, float)), (4,))
         self._kdiag = self.config.gain_per_dt(self._kp, 1.0 / self.config.reference_rate_hz)  # (35) per reference tick
         self.reset(np.zeros(4), geometry.slide_min_mm)
@@ -236,6 +248,8 @@ class TipController:
         self._x_ff: np.ndarray | None = None
         self._last_cmd = clamp_command(self.geometry, psi, h)
         self._last_h = h
+        self._q_ext: np.ndarray | None = None  # previewed feed-forward cable goals of the last tick
+        self._q_dir = np.zeros(self.geometry.n_cables)  # their direction of motion (0: unknown)
         self._prev_u_d: np.ndarray | None = None
         self._t_last: float | None = None
         if not hasattr(self, "_t_bias"):
@@ -303,6 +317,11 @@ class TipController:
             u_ff, h_ff = psi_to_u(psi_a), h_a
         else:
             u_ff, h_ff = u_d, h_d
+        # the reference's preview by the lag (the lag-inverted command leads it by about that much):
+        # where the cable inverse takes the cable motion from, free of feedback and noise
+        u_pre = u_ff
+        if lead > 0 and c.inverts_lag:
+            u_pre = u_ff + (u_ff - u_d) * (c.model_lag_s / lead)
         adapt = c.mode == "closed" and c.law == "improved" and c.adapt
         if adapt:
             u_ff = self._model.invert(u_ff)
@@ -355,6 +374,8 @@ class TipController:
             else:
                 self._x_ff = u_ff
             cmd = self._compose(u_lead + self._du, h_ff + self._dh)
+            if c.mode == "closed" and c.law == "improved" and cmd is not self._last_cmd:
+                cmd = self._compensate_cables(cmd, u_pre, self._model.invert(u_pre) if adapt else u_pre)
         # lag model for the estimator's occlusion bridging
         if c.model_lag_s > 0:
             a = 1.0 - math.exp(-dt_s / c.model_lag_s)
@@ -402,3 +423,26 @@ class TipController:
             self._du, self._dh = np.zeros(4), 0.0
             return self._last_cmd  # never forward a non-finite command
         return clamp_command(self.geometry, u_to_psi(u_cmd), h_cmd)
+
+    def _compensate_cables(self, cmd: Command, u_pre: np.ndarray, u_pre_model: np.ndarray) -> Command:
+        """Inverse of the cables' pretension slack (deadband around zero) and friction play
+        (backlash): the goal gets + slack * sign(q) (smoothed) and leads by half the play in the
+        direction of motion, taken from the previewed reference's cable goals -B u_pre (the slack's
+        sign through the learnt plant map, u_pre_model, as it depends on where the cable is), not
+        from the whole goal: they are smooth and noise-free, so noise through the feedback neither
+        makes the play offset chatter nor passes through the deadband inverse's steep step, and the
+        feedback cannot flip the direction (on a body with less play than the nominal such flips
+        limit-cycle). The direction is held while the reference stands still."""
+        c, g = self.config, self.geometry
+        if c.cable_backlash_mm <= 0 and c.cable_slack_mm <= 0:
+            return cmd
+        q_pre, q_pre_m = -self._b @ u_pre, -self._b @ u_pre_model
+        if not (np.all(np.isfinite(q_pre)) and np.all(np.isfinite(q_pre_m))):
+            return cmd
+        q = np.asarray(cmd.cables_mm, float) + c.cable_slack_mm * np.tanh(q_pre_m / c.slack_smoothing_mm)
+        if self._q_ext is not None:
+            moving = np.abs(q_pre - self._q_ext) > 1e-9  # not rounding noise (u2 = -u1: distal cables still)
+            self._q_dir[moving] = np.sign(q_pre - self._q_ext)[moving]
+        self._q_ext = q_pre
+        q = np.clip(q + 0.5 * c.cable_backlash_mm * self._q_dir, -g.cable_travel_mm, g.cable_travel_mm)
+        return replace(cmd, cables_mm=q)
