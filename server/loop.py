@@ -730,7 +730,7 @@ class ControlLoop:
         while self._closing:
             rec, end = self._closing.pop(0)
             rec.append(lines)
-            rec.close(end)
+            rec.close_soon(end)  # the fsync happens on the recorder's thread, not in this tick
 
     def _telemetry(self, tick: dict[str, Any]) -> dict[str, Any]:
         return telemetry_from_record(tick, self.geometry.n_segments, self.geometry.n_cables, self.run)

@@ -95,13 +95,14 @@ class Recorder:
         self.id = f"{stamp}-{safe_name(name)}.jsonl"
         self.path = root / self.id
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-        self._q: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+        self._q: queue.SimpleQueue[bytes | dict | None] = queue.SimpleQueue()
         self._closed = False
         self.lines_written = 0
         self.errors: list[str] = []
-        head = {"type": "header", "schema": SCHEMA_VERSION, "software": software_version(),
-                "created_utc": stamp, **header}
-        self._write((dumps(head) + "\n").encode())
+        # serialised and written by the writer thread (first in its queue): the control tick that
+        # starts a run pays no JSON of the full config and path
+        self._q.put({"type": "header", "schema": SCHEMA_VERSION, "software": software_version(),
+                     "created_utc": stamp, **header})
         self._thread = threading.Thread(target=self._run, name=f"recorder-{self.id}", daemon=True)
         self._thread.start()
 
@@ -114,9 +115,16 @@ class Recorder:
     def _run(self) -> None:
         while True:
             chunk = self._q.get()
-            if chunk is None:
+            if chunk is None:  # closing: the fsync and close happen here, never on the caller's thread
+                try:
+                    os.fsync(self._fd)
+                except OSError:
+                    pass
+                os.close(self._fd)
                 return
             try:
+                if isinstance(chunk, dict):
+                    chunk = (dumps(chunk) + "\n").encode()
                 self._write(chunk)
                 self.lines_written += chunk.count(b"\n")
             except OSError as exc:  # disk full etc.: keep the loop running, report it
@@ -129,18 +137,18 @@ class Recorder:
         if data:
             self._q.put(data)
 
-    def close(self, end: dict[str, Any] | None = None, timeout_s: float = 5.0) -> None:
+    def close_soon(self, end: dict[str, Any] | None = None) -> None:
+        """Queue the end line and the close; returns at once (the control tick calls this)."""
         if self._closed:
             return
         self.append([{"type": "end", **(end or {})}])
         self._closed = True
         self._q.put(None)
+
+    def close(self, end: dict[str, Any] | None = None, timeout_s: float = 5.0) -> None:
+        """Close and wait until the file is written, synced and closed (idempotent)."""
+        self.close_soon(end)
         self._thread.join(timeout_s)
-        try:
-            os.fsync(self._fd)
-        except OSError:
-            pass
-        os.close(self._fd)
 
 
 @dataclass
