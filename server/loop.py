@@ -24,7 +24,7 @@ from vertip.server.config import ServerConfig
 from vertip.server.errors import StateConflict
 from vertip.server.limits import guard
 from vertip.server.pipeline import Pipeline
-from vertip.server.recording import Recorder, dumps
+from vertip.server.recording import Recorder, RecordingWriter, dumps
 from vertip.server.runs import RunSpec, RunState, new_run_id
 from vertip.server.states import Request, State, check
 
@@ -68,6 +68,7 @@ class ControlLoop:
         self._ended: list[RunState] = []
         self.runs: collections.OrderedDict[str, RunState] = collections.OrderedDict()
         self.recorder: Recorder | None = None
+        self.rec_writer: RecordingWriter | None = None
         self._closing: list[tuple[Recorder, dict[str, Any]]] = []
         self.last_cmd: Command | None = None
         self.slide_target: float | None = None
@@ -139,6 +140,8 @@ class ControlLoop:
     def open_devices(self) -> None:
         """Open every device, then publish a complete status (requests are served from here
         on: status must be complete before the first tick lands)."""
+        if self.rec_writer is None:  # started here, not in a tick (and with this thread's scheduling)
+            self.rec_writer = RecordingWriter()
         self._open_devices()
         self._publish_snapshot(self.clock())
 
@@ -163,6 +166,8 @@ class ControlLoop:
         for rec, end in self._closing:
             rec.close(end)
         self._closing.clear()
+        if self.rec_writer is not None:
+            self.rec_writer.stop()
         errors = []
         for fn in (lambda: self.rig.pump.set(False), self.rig.slide.feed_hold):
             try:
@@ -495,7 +500,7 @@ class ControlLoop:
                   "calibration": {"camera_to_rcm": None if self.pipe.camera_to_rcm is None
                                   else np.asarray(self.pipe.camera_to_rcm).tolist()},
                   "mode": self.rig.mode, "rate_hz": self.cfg.rate_hz}
-        self.recorder = Recorder(self.cfg.recordings_dir, spec.name, header)
+        self.recorder = Recorder(self.cfg.recordings_dir, spec.name, header, writer=self.rec_writer)
         run.recording_id = self.recorder.id
         self.run = run
         self.runs[run.run_id] = run
@@ -750,6 +755,8 @@ class ControlLoop:
             "pump_on": self.pump_on, "homed": self.homed, "jogging": self.jog is not None,
             "run": None if self.run is None else self.run.info(),
             "recording_id": None if self.recorder is None else self.recorder.id,
+            # disk trouble while recording (full, permissions): shown, the run goes on
+            "recording_errors": [] if self.recorder is None else list(self.recorder.errors[-3:]),
             "health_issue": self.health_issue,
             "reference_tip_mm": self.reference_tip().tolist(),  # where a relative jog starts
         }

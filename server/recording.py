@@ -81,30 +81,77 @@ def recording_path(root: Path, rec_id: str) -> Path:
     return p
 
 
-class Recorder:
-    """Appends lines to one recording file from a dedicated writer thread.
+class RecordingWriter:
+    """One long-lived thread that opens, appends to, syncs and closes recording files, in the
+    order it was asked to. Starting a run then costs the control tick no thread start, file
+    creation or JSON of the header: only a queue put."""
 
-    ``append`` never blocks on disk: it queues a complete chunk of lines. ``close`` drains the
-    queue, writes the end line and closes the file (idempotent).
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="recording-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, rec: "Recorder", kind: str, data: Any = None) -> None:
+        self._q.put((rec, kind, data))
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            rec, kind, data = item
+            try:
+                rec._handle(kind, data)
+            except OSError as exc:  # disk full, permissions...: keep the loop running, report it
+                rec.errors.append(f"{kind}: {exc}")
+            if kind == "close":
+                rec._done.set()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout_s)
+
+
+class Recorder:
+    """One recording file, written by a ``RecordingWriter`` thread (its own when none is given).
+
+    ``append`` never blocks on disk: it queues a complete chunk of lines. ``close_soon`` queues
+    the end line and the close; ``close`` also waits for them (idempotent).
     """
 
-    def __init__(self, root: Path, name: str, header: dict[str, Any], *, utc: datetime | None = None):
-        root = Path(root)
-        root.mkdir(parents=True, exist_ok=True)
+    def __init__(self, root: Path, name: str, header: dict[str, Any], *, utc: datetime | None = None,
+                 writer: RecordingWriter | None = None):
+        self.root = Path(root)
         stamp = (utc or datetime.now(timezone.utc)).strftime("%Y%m%dT%H%M%S%fZ")
         self.id = f"{stamp}-{safe_name(name)}.jsonl"
-        self.path = root / self.id
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-        self._q: queue.SimpleQueue[bytes | dict | None] = queue.SimpleQueue()
+        self.path = self.root / self.id
+        self._fd: int | None = None
         self._closed = False
+        self._done = threading.Event()
         self.lines_written = 0
         self.errors: list[str] = []
-        # serialised and written by the writer thread (first in its queue): the control tick that
-        # starts a run pays no JSON of the full config and path
-        self._q.put({"type": "header", "schema": SCHEMA_VERSION, "software": software_version(),
-                     "created_utc": stamp, **header})
-        self._thread = threading.Thread(target=self._run, name=f"recorder-{self.id}", daemon=True)
-        self._thread.start()
+        self._own = writer is None
+        self._writer = writer if writer is not None else RecordingWriter()
+        self._writer.put(self, "open", {"type": "header", "schema": SCHEMA_VERSION, "software": software_version(),
+                                        "created_utc": stamp, **header})
+
+    def _handle(self, kind: str, data: Any) -> None:
+        """Writer thread only."""
+        if kind == "open":
+            self.root.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+            self._write((dumps(data) + "\n").encode())
+        elif kind == "data":
+            if self._fd is None:
+                raise OSError("recording file is not open")
+            self._write(data)
+            self.lines_written += data.count(b"\n")
+        elif kind == "close" and self._fd is not None:
+            try:
+                os.fsync(self._fd)
+            finally:
+                os.close(self._fd)
+                self._fd = None
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -112,30 +159,12 @@ class Recorder:
             n = os.write(self._fd, view)
             view = view[n:]
 
-    def _run(self) -> None:
-        while True:
-            chunk = self._q.get()
-            if chunk is None:  # closing: the fsync and close happen here, never on the caller's thread
-                try:
-                    os.fsync(self._fd)
-                except OSError:
-                    pass
-                os.close(self._fd)
-                return
-            try:
-                if isinstance(chunk, dict):
-                    chunk = (dumps(chunk) + "\n").encode()
-                self._write(chunk)
-                self.lines_written += chunk.count(b"\n")
-            except OSError as exc:  # disk full etc.: keep the loop running, report it
-                self.errors.append(str(exc))
-
     def append(self, records: Iterable[dict[str, Any]]) -> None:
         if self._closed:
             return
         data = "".join(dumps(r) + "\n" for r in records).encode()
         if data:
-            self._q.put(data)
+            self._writer.put(self, "data", data)
 
     def close_soon(self, end: dict[str, Any] | None = None) -> None:
         """Queue the end line and the close; returns at once (the control tick calls this)."""
@@ -143,12 +172,14 @@ class Recorder:
             return
         self.append([{"type": "end", **(end or {})}])
         self._closed = True
-        self._q.put(None)
+        self._writer.put(self, "close")
 
     def close(self, end: dict[str, Any] | None = None, timeout_s: float = 5.0) -> None:
         """Close and wait until the file is written, synced and closed (idempotent)."""
         self.close_soon(end)
-        self._thread.join(timeout_s)
+        self._done.wait(timeout_s)
+        if self._own:
+            self._writer.stop(timeout_s)
 
 
 @dataclass

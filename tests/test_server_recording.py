@@ -109,3 +109,45 @@ def test_shipped_demo_recording_reports_and_loads(capsys):
     assert out["result"]["table"]["norm_mm"] < 10.0
     assert main(["replay", str(demo[0]), "--speed", "100", "--no-viser"]) == 0
     assert "played" in capsys.readouterr().out
+
+
+def test_one_writer_thread_serves_many_recordings_and_reports_disk_errors(tmp_path):
+    from vertip.server.recording import RecordingWriter
+
+    w = RecordingWriter()
+    a = Recorder(tmp_path, "a", {"run": {"name": "a"}}, writer=w)
+    b = Recorder(tmp_path, "b", {"run": {"name": "b"}}, writer=w)
+    for t in _ticks(30):
+        a.append([t])
+        b.append([t, t])
+    a.close_soon({"status": "done"})  # returns at once; the writer syncs and closes
+    b.close({"status": "aborted"})  # waits: everything queued before it is on disk
+    a.close()
+    ra, rb = read_recording(a.path), read_recording(b.path)
+    assert ra.complete and rb.complete and len(ra.ticks) == 30 and len(rb.ticks) == 60
+    assert ra.end["status"] == "done" and rb.end["status"] == "aborted"
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("x")
+    bad = Recorder(blocker, "c", {"run": {"name": "c"}}, writer=w)  # the folder cannot be made
+    bad.append(_ticks(2))
+    bad.close()  # no exception on the caller's (control) thread: the errors are reported
+    assert bad.errors and any("open" in e for e in bad.errors)
+    w.stop()
+
+
+def test_a_recording_that_cannot_be_written_is_shown_and_the_run_goes_on(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+
+    async def main():
+        async with running_app(tmp_path, recordings_dir=blocker) as c:
+            await ready(c)
+            r = await c.post("/api/runs", json={"name": "oval", "duration_s": 5.0})
+            assert r.status_code == 201
+            for _ in range(100):
+                st = (await c.get("/api/status")).json()
+                if st["recording_errors"]:
+                    break
+                await asyncio.sleep(0.02)
+            assert st["recording_errors"] and st["state"] == "RUNNING"
+    asyncio.run(main())
