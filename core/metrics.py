@@ -21,6 +21,16 @@ PAPER_TABLE_II = {
 }
 
 
+def percentile(values, q: float, ndigits: int | None = None) -> float | None:
+    """The q-th percentile of ``values`` (an array, or any iterable of numbers: a deque another
+    thread appends to is copied with list() first, which is atomic), or None when empty."""
+    a = np.asarray(values if isinstance(values, np.ndarray) else list(values), float)
+    if a.size == 0:
+        return None
+    v = float(np.percentile(a, q))
+    return v if ndigits is None else round(v, ndigits)
+
+
 def _rmse_over_trials(sq: np.ndarray) -> float:
     """sqrt( 1/N sum_trials ( sum_nodes sq / m ) ), the formula under Table I."""
     return float(np.sqrt(np.mean(np.mean(sq, axis=-1))))

@@ -29,7 +29,8 @@ import numpy as np
 from vertip.core.errors import DeviceError
 from vertip.server.config import ServerConfig
 from vertip.server.errors import StateConflict
-from vertip.server.loop import ControlLoop, request_checked
+from vertip.core.metrics import percentile
+from vertip.server.loop import ControlLoop, request_checked, try_realtime
 from vertip.server.states import Request, State
 
 _TICK_BACKLOG = 200  # ticks queued for a stalled API process before new ones are dropped
@@ -124,27 +125,17 @@ class _Outbox:
         self.thread.join(timeout_s)
 
 
-def _rig_info(rig: Any, geometry) -> dict[str, Any]:
-    cam = getattr(rig, "endoscope", None)
-    return {"mode": rig.mode, "has_endoscope": cam is not None}
-
-
 def child_main(config: ServerConfig, conn) -> None:
     """Entry point of the control process (spawned: no threads or sockets inherited)."""
     import os
     import sys
 
     sys.setswitchinterval(0.0002)  # the outbox/command/camera threads hand the GIL back quickly
-    # Every thread of this process inherits what is set here. A thread that holds the GIL the
-    # control thread waits for must not be preempted by the rest of the machine (priority
-    # inversion through the GIL): real-time just below the control thread where permitted
-    # (all of them block on I/O or timers; the kernel's RT throttling still bounds them), else nice.
-    if config.control_nice is not None:
+    if config.control_nice is not None:  # inherited by every thread started from here on
         try:
             os.setpriority(os.PRIO_PROCESS, 0, int(config.control_nice))
         except OSError:
             pass
-    # (real time is set below, once the imports and the rig set-up are done: they need no priority)
     from vertip.server.app import make_rig
     from vertip.server.pipeline import default_pipeline
     from vertip.server.sim_pool import attach_sim_pool
@@ -159,11 +150,13 @@ def child_main(config: ServerConfig, conn) -> None:
     lease = LeaseMirror()
     loop = ControlLoop(config, rig, pipeline, lease=lease, realtime=True)
     attach_sim_pool(loop)
-    if config.control_rt_priority is not None and hasattr(os, "sched_setscheduler"):
-        try:  # before any thread of ours starts, so they all inherit it
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, int(config.control_rt_priority) - 5)))
-        except (OSError, ValueError):
-            pass
+    # Every thread of ours inherits this (so it is set after the imports and the rig set-up, and
+    # before any of them starts). A thread holding the GIL the control thread waits for must not
+    # be preempted by the rest of the machine (priority inversion through the GIL): real-time
+    # just below the control thread where permitted; they all block on I/O or timers, and the
+    # kernel's RT throttling still bounds them.
+    if config.control_rt_priority is not None:
+        try_realtime(max(1, int(config.control_rt_priority) - 5))
     out = _Outbox(conn)
     stats_at = [0.0]
 
@@ -178,11 +171,11 @@ def child_main(config: ServerConfig, conn) -> None:
 
     loop.emit = emit
     loop.open_devices()
-    out.put(("ready", {**_rig_info(rig, config.geometry), "snapshot": loop.snapshot,
+    out.put(("ready", {"mode": rig.mode, "snapshot": loop.snapshot,
                        "events": list(loop.events), "stats": loop.loop_stats()}))
     pace = threading.Thread(target=loop.pace_forever, name="vertip-control", daemon=True)
     pace.start()
-    calls = {"capture_endoscope": loop.capture_endoscope, "loop_stats": loop.loop_stats}
+    calls = {"capture_endoscope": loop.capture_endoscope}
     while True:
         try:
             msg = conn.recv()
@@ -223,8 +216,10 @@ def child_main(config: ServerConfig, conn) -> None:
 
 # ------------------------------------------------------------------ API side
 class RigInfo:
-    def __init__(self, mode: str, has_endoscope: bool):
-        self.mode, self.has_endoscope = mode, has_endoscope
+    """What the API needs to know of the rig in the other process."""
+
+    def __init__(self, mode: str):
+        self.mode = mode
 
 
 class RemoteLoop:
@@ -234,7 +229,7 @@ class RemoteLoop:
 
     def __init__(self, config: ServerConfig, lease: Any):
         self.cfg, self.lease, self.geometry = config, lease, config.geometry
-        self.rig = RigInfo("hardware" if config.hardware else "sim", False)
+        self.rig = RigInfo("hardware" if config.hardware else "sim")
         self.snapshot: dict[str, Any] = {"state": State.DISABLED.value, "tick": 0}
         self.events: collections.deque = collections.deque(maxlen=200)
         self.run_infos: collections.OrderedDict[str, dict[str, Any]] = collections.OrderedDict()
@@ -265,9 +260,7 @@ class RemoteLoop:
         return None if self._proc is None else self._proc.pid
 
     def loop_stats(self) -> dict[str, Any]:
-        def pct(d, q):
-            a = np.asarray(list(d), float)
-            return round(float(np.percentile(a, q)), 3) if a.size else None
+        pct = lambda d, q: percentile(d, q, 3)
         return {**self._stats, "control_pid": self.pid,
                 "tick_to_api_ms_p50": pct(self._arrival_ms, 50), "tick_to_api_ms_p99": pct(self._arrival_ms, 99),
                 "tick_to_sent_ms_p50": pct(self._outbox_ms, 50), "tick_to_sent_ms_p99": pct(self._outbox_ms, 99)}
@@ -410,7 +403,7 @@ class RemoteLoop:
                         fut.set_exception(unpack_exception(value))
             elif kind == "ready":
                 info = msg[1]
-                self.rig = RigInfo(info["mode"], info["has_endoscope"])
+                self.rig = RigInfo(info["mode"])
                 self.events.extend(info["events"])
                 self._merge(info["snapshot"], {}, info["stats"])
                 self._ready.set()

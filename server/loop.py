@@ -19,6 +19,7 @@ import numpy as np
 
 from vertip.core.errors import LimitError, StaleDataError, VertipError
 from vertip.core.kinematics import config_from_cables, forward
+from vertip.core.metrics import percentile
 from vertip.core.types import Command
 from vertip.server.config import ServerConfig
 from vertip.server.errors import StateConflict
@@ -39,6 +40,20 @@ class _Pending:
     future: concurrent.futures.Future
     t_submit: float
     tick_submit: int = 0
+
+
+def try_realtime(priority: int) -> bool:
+    """Best effort: SCHED_FIFO at ``priority`` for the calling thread (Linux; needs root or
+    CAP_SYS_NICE). Threads it starts later inherit it. False when not permitted."""
+    import os
+
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return True
+    except (OSError, ValueError):
+        return False
 
 
 async def request_checked(loop: Any, request: Request, payload: Any, timeout_s: float) -> dict[str, Any]:
@@ -197,13 +212,9 @@ class ControlLoop:
 
         self.scheduling = "default"
         prio = self.cfg.control_rt_priority
-        if self.realtime and prio is not None and hasattr(os, "sched_setscheduler"):
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
-                self.scheduling = f"SCHED_FIFO {int(prio)}"
-                return
-            except (OSError, AttributeError, ValueError):
-                pass
+        if self.realtime and prio is not None and try_realtime(prio):
+            self.scheduling = f"SCHED_FIFO {int(prio)}"
+            return
         if self.cfg.control_nice is None:
             return
         try:
@@ -772,6 +783,7 @@ class ControlLoop:
         self._ended.clear()
         while len(self.run_infos) > 50:
             self.run_infos.pop(next(iter(self.run_infos)))
+        self._changed_runs.intersection_update(self.run_infos)  # in-process nobody takes them
         self.snapshot = snap
         return snap
 
@@ -809,15 +821,15 @@ class ControlLoop:
         p = np.asarray(self.periods_ms, float)
         c = np.asarray(self.computes_ms, float)
         cc = np.asarray(self.compute_cpu_ms, float)
-        pct = lambda a, q: float(np.percentile(a, q)) if a.size else None
         a = np.asarray(self.abort_latency_ms, float)
         err = np.abs(p - 1e3 * self.cfg.period_s)
-        return {"rate_hz": self.cfg.rate_hz, "period_ms_p50": pct(p, 50), "period_ms_p99": pct(p, 99),
-                "period_err_ms_p99": pct(err, 99), "abort_ms_p50": pct(a, 50), "abort_ms_p99": pct(a, 99),
+        return {"rate_hz": self.cfg.rate_hz, "ticks": self.tick_n,
+                "period_ms_p50": percentile(p, 50), "period_ms_p99": percentile(p, 99),
+                "period_err_ms_p99": percentile(err, 99), "period_ms_max": float(p.max()) if p.size else None,
+                "abort_ms_p50": percentile(a, 50), "abort_ms_p99": percentile(a, 99),
                 "abort_ticks_max": max(self.abort_ticks) if self.abort_ticks else None,
-                "ticks": self.tick_n,
-                "period_ms_max": float(p.max()) if p.size else None, "compute_ms_p50": pct(c, 50),
-                "compute_ms_p99": pct(c, 99), "compute_cpu_ms_p50": pct(cc, 50), "compute_cpu_ms_p99": pct(cc, 99),
+                "compute_ms_p50": percentile(c, 50), "compute_ms_p99": percentile(c, 99),
+                "compute_cpu_ms_p50": percentile(cc, 50), "compute_cpu_ms_p99": percentile(cc, 99),
                 "overruns": self.overruns, "missed_ticks": self.missed_ticks,
                 "scheduling": self.scheduling}
 

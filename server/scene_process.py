@@ -96,7 +96,6 @@ class SceneProcess:
     update_from_tick = push_tick
 
     def _call(self, name: str, *args: Any, **kw: Any) -> None:
-        args = tuple(np.asarray(a) if isinstance(a, (list, tuple)) else a for a in args)
         with self._lock:
             self._cmds.append((name, args, kw))
         self._wake.set()

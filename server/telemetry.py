@@ -10,7 +10,7 @@ import collections
 import time
 from typing import Any
 
-import numpy as np
+from vertip.core.metrics import percentile
 
 
 class Hub:
@@ -49,7 +49,7 @@ class Hub:
             self.latency_ms.append((time.time() - wall_s) * 1e3)
 
     def stats(self) -> dict[str, Any]:
-        lat = np.asarray(list(self.latency_ms), float)
-        pct = lambda q: round(float(np.percentile(lat, q)), 3) if lat.size else None
+        lat = list(self.latency_ms)
+        pct = lambda q: percentile(lat, q, 3)
         return {"clients": len(self.clients), "sent": self.sent, "dropped": self.dropped,
                 "server_latency_ms_p50": pct(50), "server_latency_ms_p99": pct(99)}

@@ -114,7 +114,11 @@ def test_simulated_capture_plan_and_suction_run(tmp_path):
 
 
 def test_big_image_goes_to_the_planner_process_through_shared_memory(tmp_path):
+    import concurrent.futures
     import os
+
+    from vertip.server.api.suction import plan_from_shared, planner
+    from vertip.server.models import PlanRequest
 
     sc = make_scene(3, size=(1600, 1200))  # 5.8 MB RGB: over the sharing threshold
     m = sc.pool_masks[0]
@@ -126,12 +130,18 @@ def test_big_image_goes_to_the_planner_process_through_shared_memory(tmp_path):
         async with running_sim_app(tmp_path, planner_process=True) as c:
             r = await c.post("/api/suction/image", files={"file": ("big.png", png.tobytes(), "image/png")})
             assert r.status_code == 201, r.text
-            im = c.app.state.ctx.suction.images[r.json()["image_id"]]
+            ctx = c.app.state.ctx
+            im = ctx.suction.images[r.json()["image_id"]]
             name = im["shared"].spec()[0]
             assert os.path.exists(f"/dev/shm/{name}")
+            assert isinstance(planner(ctx), concurrent.futures.ProcessPoolExecutor)  # so plan_image shares
             r = await c.post("/api/suction/plan", json={"image_id": r.json()["image_id"], "seed_px": seed})
             assert r.status_code == 200, r.text
             assert r.json()["coverage"] > 0.9 and len(r.json()["path_px"]) > 10
+            # the worker's side, here in-process: it maps the same pixels by name and plans the same path
+            body = PlanRequest(image_id="x", seed_px=seed)
+            same = plan_from_shared(ctx.config.geometry, im["shared"].spec(), im["calibration"], body)
+            assert same["path_px"] == r.json()["path_px"]
             return name
 
     name = asyncio.run(main())

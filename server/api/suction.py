@@ -77,8 +77,7 @@ async def plan_image(c: AppContext, im: dict[str, Any], body: Any) -> dict[str, 
 
     from vertip.server.suction_adapter import make_plan
 
-    await run_planner(c, None)  # make sure the planner exists to know what it is
-    if im.get("shared") is not None and isinstance(c.planner, concurrent.futures.ProcessPoolExecutor):
+    if im.get("shared") is not None and isinstance(planner(c), concurrent.futures.ProcessPoolExecutor):
         return await run_planner(c, plan_from_shared, c.config.geometry, im["shared"].spec(), im["calibration"], body)
     return await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, body)
 
@@ -146,9 +145,9 @@ def _background_priority() -> None:
     import vertip.server.suction_adapter  # noqa: F401  (warm: the first plan should not pay the imports)
 
 
-async def run_planner(c: AppContext, fn, *args):
-    """Heavy planning in a separate process (its Python never competes with the control loop
-    for the GIL); falls back to the thread executor if a process cannot be started."""
+def planner(c: AppContext):
+    """The planning executor, created on first use: a process (its Python never competes with
+    the console for the GIL), or the thread executor if configured so or a process cannot start."""
     if c.planner is None and not c.config.planner_process:
         c.planner = c.executor
     if c.planner is None:
@@ -160,9 +159,12 @@ async def run_planner(c: AppContext, fn, *args):
                                                                initializer=_background_priority)
         except Exception:
             c.planner = c.executor
-    if fn is None:
-        return None
-    return await asyncio.get_running_loop().run_in_executor(c.planner, fn, *args)
+    return c.planner
+
+
+async def run_planner(c: AppContext, fn, *args):
+    """Heavy planning on the planner (see ``planner``)."""
+    return await asyncio.get_running_loop().run_in_executor(planner(c), fn, *args)
 
 
 async def _in_executor(c: AppContext, fn, *args):

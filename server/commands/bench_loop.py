@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from vertip.core.metrics import percentile
+
 TOKEN = "bench-loop-token"
 _HEAD = re.compile(r'\{"type":"tick","replay":false,"tick":(\d+),"t_s":[^,]+,"wall_s":([0-9.eE+-]+)')
 
@@ -35,8 +37,7 @@ def add_arguments(p) -> None:
 
 
 def _pct(a, q):
-    a = np.asarray(a, float)
-    return round(float(np.percentile(a, q)), 3) if a.size else None
+    return percentile(a, q, 3)
 
 
 def _split_by_window(lat_ms, at_s, window) -> dict:
