@@ -314,3 +314,16 @@ async def wait_run(client, run_id, timeout_s=10.0):
         await _asyncio.sleep(0.02)
         t += 0.02
     raise AssertionError(f"run {run_id} still {info['state']}")
+
+
+def read_closed_recording(path, timeout_s: float = 2.0):
+    """The recording once its writer thread has written the end line (the loop closes it
+    asynchronously, a few ms after the run's end is visible in status), or the last read."""
+    from vertip.server.recording import read_recording
+
+    deadline = time.monotonic() + timeout_s
+    rec = read_recording(path)
+    while not rec.complete and time.monotonic() < deadline:
+        time.sleep(0.01)
+        rec = read_recording(path)
+    return rec

@@ -5,8 +5,7 @@ import json
 import httpx
 import numpy as np
 
-from fakes import TOKEN, ready, running_app, wait_run, wait_state
-from vertip.server.recording import read_recording
+from fakes import TOKEN, read_closed_recording, ready, running_app, wait_run, wait_state
 
 
 def run(coro):
@@ -37,7 +36,7 @@ def test_full_sequence_run_pause_resume_and_table(tmp_path):
             assert set(table) >= {"x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg"}
             assert table["norm_mm"] < 10.0
             assert (await c.get("/api/status")).json()["state"] == "READY"
-            rec = read_recording(tmp_path / "rec" / info["recording_id"])
+            rec = read_closed_recording(tmp_path / "rec" / info["recording_id"])
             assert rec.complete and not rec.truncated
             assert rec.header["schema"] == 1 and rec.header["config"]["token"] == "***"
             ticks = [t["tick"] for t in rec.ticks]
@@ -80,7 +79,7 @@ def test_abort_during_run_stops_next_tick_pump_off_pose_held(tmp_path):
             assert np.allclose(c.world.q, q)  # pose held
             assert c.world.pump is False
             assert list(c.app.state.ctx.loop.abort_ticks) in ([0], [1])  # applied by the next tick at the latest
-            rec = read_recording(tmp_path / "rec" / info["recording_id"])
+            rec = read_closed_recording(tmp_path / "rec" / info["recording_id"])
             assert rec.complete and rec.end["status"] == "aborted"
     run(main())
 
@@ -181,7 +180,7 @@ def test_faults_go_to_fault_hold_safe_state_and_need_reset(tmp_path):
             await asyncio.sleep(0.05)
             r = await c.post("/api/reset")
             assert r.status_code == 200 and r.json()["state"] in ("READY", "ENABLED")
-            rec = read_recording(tmp_path / "rec" / info["recording_id"])
+            rec = read_closed_recording(tmp_path / "rec" / info["recording_id"])
             assert rec.complete and rec.end["status"] == "fault"
             assert any(e["kind"] == "fault.device" for e in rec.events)
             ticks = [t["tick"] for t in rec.ticks]

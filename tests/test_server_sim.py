@@ -1,8 +1,7 @@
 """Fault injection from the simulator during runs: each ends in FAULT with the recording intact."""
 import asyncio
 
-from fakes import running_sim_app, wait_state
-from vertip.server.recording import read_recording
+from fakes import read_closed_recording, running_sim_app, wait_state
 
 
 async def _to_ready(c):
@@ -36,7 +35,7 @@ def test_sim_faults_end_in_fault_and_recordings_keep_every_tick(tmp_path):
                 s = await wait_state(c, "FAULT", timeout_s=5)
                 assert s["fault"]["kind"] in kinds, (name, s["fault"])
                 assert s["pump_on"] is False
-                rec = read_recording(tmp_path / rec_id)
+                rec = read_closed_recording(tmp_path / rec_id)
                 assert rec.complete and rec.end["status"] == "fault" and not rec.truncated, name
                 ticks = [t["tick"] for t in rec.ticks]
                 assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), name
