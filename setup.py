@@ -3,6 +3,7 @@
 Kept in setup.py (not a static list in pyproject.toml) so a new sub-package is picked up
 without editing packaging metadata.
 """
+
 from pathlib import Path
 
 from setuptools import setup
@@ -31,7 +32,9 @@ setup(
     package_data={
         "vertip.web": ["*.html", "*.js", "*.css", "vendor/*", "static/*", "static/**/*"],
         "vertip.recordings": ["*.jsonl", "*.md"],
-        "vertip.drivers": ["*.toml"],
+        "vertip.drivers": ["*.toml", "*.json", "*.md", "sim/calibrations/*.json", "py.typed"],
+        "vertip.core": ["py.typed"],  # PEP 561: the packages ship their annotations
+        "vertip.server": ["py.typed"],
     },
     include_package_data=True,
 )

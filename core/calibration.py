@@ -5,9 +5,12 @@ For an eye-to-hand camera the scene is static, so the ChArUco corners of every i
 into one PnP problem (more images = less corner noise). Result:
 camera_to_rcm = board_to_rcm @ inv(cam_from_board), with the reprojection error per image.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -18,14 +21,18 @@ from .types import Intrinsics
 
 @dataclass(frozen=True)
 class BoardSpec:
+    """A ChArUco calibration board: squares (columns, rows), square and marker sizes (mm), ArUco dictionary."""
+
     squares: tuple[int, int] = (5, 7)  # (columns, rows)
     square_mm: float = 20.0
     marker_mm: float = 15.0
     dictionary: int = cv2.aruco.DICT_4X4_50
 
     def board(self) -> cv2.aruco.CharucoBoard:
-        return cv2.aruco.CharucoBoard(self.squares, self.square_mm, self.marker_mm,
-                                      cv2.aruco.getPredefinedDictionary(self.dictionary))
+        """The OpenCV ChArUco board of this spec (square and marker sizes in mm)."""
+        return cv2.aruco.CharucoBoard(
+            self.squares, self.square_mm, self.marker_mm, cv2.aruco.getPredefinedDictionary(self.dictionary)
+        )
 
 
 DEFAULT_BOARD = BoardSpec()
@@ -33,6 +40,8 @@ DEFAULT_BOARD = BoardSpec()
 
 @dataclass(frozen=True)
 class CalibrationResult:
+    """Eye-to-hand calibration: camera -> RCM and camera <- board poses (4x4, mm) and the reprojection error (px)."""
+
     camera_to_rcm: np.ndarray  # (4, 4)
     cam_from_board: np.ndarray  # (4, 4)
     reprojection_rms_px: float
@@ -40,10 +49,15 @@ class CalibrationResult:
     n_images: int
     n_corners: int
 
-    def report(self) -> dict:
-        return {"reprojection_rms_px": self.reprojection_rms_px, "per_image_rms_px": list(self.per_image_rms_px),
-                "n_images": self.n_images, "n_corners": self.n_corners,
-                "camera_position_rcm_mm": self.camera_to_rcm[:3, 3].tolist()}
+    def report(self) -> dict[str, Any]:
+        """JSON-ready summary: reprojection RMS in px (overall and per image) and the camera -> RCM pose."""
+        return {
+            "reprojection_rms_px": self.reprojection_rms_px,
+            "per_image_rms_px": list(self.per_image_rms_px),
+            "n_images": self.n_images,
+            "n_corners": self.n_corners,
+            "camera_position_rcm_mm": self.camera_to_rcm[:3, 3].tolist(),
+        }
 
 
 def detect_corners(image_rgb: np.ndarray, spec: BoardSpec = DEFAULT_BOARD) -> tuple[np.ndarray, np.ndarray]:
@@ -59,16 +73,22 @@ def detect_corners(image_rgb: np.ndarray, spec: BoardSpec = DEFAULT_BOARD) -> tu
     return corners.reshape(-1, 2).astype(float), ids.reshape(-1).astype(int)
 
 
-def _h_from(rvec, tvec) -> np.ndarray:
+def _h_from(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     h = np.eye(4)
     h[:3, :3] = cv2.Rodrigues(rvec)[0]
     h[:3, 3] = np.asarray(tvec).reshape(3)
     return h
 
 
-def calibrate_camera_to_rcm(images_rgb, intrinsics: Intrinsics, board_to_rcm: np.ndarray, *,
-                            spec: BoardSpec = DEFAULT_BOARD, dist_coeffs: np.ndarray | None = None,
-                            min_corners: int = 8) -> CalibrationResult:
+def calibrate_camera_to_rcm(
+    images_rgb: Sequence[np.ndarray],
+    intrinsics: Intrinsics,
+    board_to_rcm: np.ndarray,
+    *,
+    spec: BoardSpec = DEFAULT_BOARD,
+    dist_coeffs: np.ndarray | None = None,
+    min_corners: int = 8,
+) -> CalibrationResult:
     """Pool the ChArUco corners of all images (static camera and board) and solve one PnP."""
     board_to_rcm = np.asarray(board_to_rcm, float)
     if board_to_rcm.shape != (4, 4) or not np.all(np.isfinite(board_to_rcm)):
@@ -80,7 +100,7 @@ def calibrate_camera_to_rcm(images_rgb, intrinsics: Intrinsics, board_to_rcm: np
     for img in images_rgb:
         c, ids = detect_corners(img, spec)
         if len(ids) >= 4:
-            per.append((obj_all[ids].astype(np.float64), c))
+            per.append((np.asarray(obj_all)[ids].astype(np.float64), c))
     n = sum(len(c) for _, c in per)
     if n < min_corners:
         raise InvalidInputError(f"only {n} ChArUco corners found in {len(per)} usable image(s); need {min_corners}")
@@ -98,8 +118,14 @@ def calibrate_camera_to_rcm(images_rgb, intrinsics: Intrinsics, board_to_rcm: np
     rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img_pts) ** 2, axis=1))))
     cam_from_board = _h_from(rvec, tvec)
     cam_to_rcm = board_to_rcm @ np.linalg.inv(cam_from_board)
-    return CalibrationResult(camera_to_rcm=cam_to_rcm, cam_from_board=cam_from_board, reprojection_rms_px=rms,
-                             per_image_rms_px=tuple(rms_each), n_images=len(per), n_corners=int(n))
+    return CalibrationResult(
+        camera_to_rcm=cam_to_rcm,
+        cam_from_board=cam_from_board,
+        reprojection_rms_px=rms,
+        per_image_rms_px=tuple(rms_each),
+        n_images=len(per),
+        n_corners=int(n),
+    )
 
 
 def pose_error(h_a: np.ndarray, h_b: np.ndarray) -> tuple[float, float]:

@@ -4,43 +4,28 @@ Frames and units (see README): millimetres, radians, seconds. RCM frame: origin 
 remote centre of motion on the rigid shaft, +z along the shaft toward the work surface.
 The proximal base sits at z = ``rcm_to_base_mm + h`` where h is the insertion slide.
 """
+
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, asdict
-from typing import Any, Mapping
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
 
 import numpy as np
 
 from .errors import ConfigError
+from .markers import MarkerLayout, layout_from_dict, layout_to_dict
+from .validation import check, check_each, reject_unknown_keys, require
 
 XI_RAD = 2.0 * math.pi / 3.0
 
 
-def _finite(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ConfigError(f"{name} must be finite, got {value!r}")
-    return v
-
-
-def _positive(name: str, value: float) -> float:
-    v = _finite(name, value)
-    if v <= 0:
-        raise ConfigError(f"{name} must be > 0, got {v}")
-    return v
-
-
-def _from_mapping(cls, data: Mapping[str, Any], where: str):
+def _from_mapping(cls: type[Cable] | type[RobotGeometry], data: Mapping[str, Any], where: str) -> set[str]:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a table/object, got {type(data).__name__}")
     known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(known)}")
+    reject_unknown_keys(where, data, known)
     return known
 
 
@@ -61,10 +46,9 @@ class Cable:
     radius_mm: float = 3.15
 
     def __post_init__(self) -> None:
-        _finite("cable.angle_rad", self.angle_rad)
-        _positive("cable.radius_mm", self.radius_mm)
-        if not isinstance(self.segment, int) or self.segment < 0:
-            raise ConfigError(f"cable.segment must be an int >= 0, got {self.segment!r}")
+        check("cable.angle_rad", self.angle_rad)
+        check("cable.radius_mm", self.radius_mm, gt=0)
+        check("cable.segment", self.segment, ge=0, integer=True)
 
 
 def paper_routing(radius_mm: float = 3.15, distal_offset_rad: float = 0.0) -> tuple[Cable, ...]:
@@ -105,64 +89,58 @@ class RobotGeometry:
     work_plane_z_mm: float = 170.0
     # Cable displacement bound: |q| <= this (mm). Default covers theta_max on both segments.
     cable_travel_mm: float = 12.0
+    # Markers on the body (positions, colours, radii): tracker, estimator, controller, renderer.
+    markers: MarkerLayout = field(default_factory=MarkerLayout)
 
     def __post_init__(self) -> None:
-        if len(self.segment_lengths_mm) < 1:
-            raise ConfigError("segment_lengths_mm needs at least one segment")
-        object.__setattr__(
-            self,
-            "segment_lengths_mm",
-            tuple(_positive(f"segment_lengths_mm[{i}]", v) for i, v in enumerate(self.segment_lengths_mm)),
-        )
-        for name in ("outer_diameter_mm", "suction_channel_mm", "theta_max_rad",
-                     "youngs_modulus_mpa", "body_outer_radius_mm", "body_inner_radius_mm",
-                     "cable_travel_mm"):
-            _positive(name, getattr(self, name))
+        require(len(self.segment_lengths_mm) >= 1, "segment_lengths_mm", self.segment_lengths_mm, "at least one length")
+        object.__setattr__(self, "segment_lengths_mm", check_each("segment_lengths_mm", self.segment_lengths_mm, gt=0))
+        for name in (
+            "outer_diameter_mm",
+            "suction_channel_mm",
+            "youngs_modulus_mpa",
+            "body_outer_radius_mm",
+            "body_inner_radius_mm",
+            "cable_travel_mm",
+        ):
+            check(name, getattr(self, name), gt=0)
+        # PCC inverse (5) is ambiguous at pi
+        check("theta_max_rad", self.theta_max_rad, gt=0, le=math.pi * 0.99)
         for name in ("rcm_to_base_mm", "slide_min_mm", "slide_max_mm", "work_plane_z_mm"):
-            _finite(name, getattr(self, name))
-        if self.theta_max_rad > math.pi * 0.99:
-            raise ConfigError(f"theta_max_rad must be < pi (PCC inverse (5) is ambiguous at pi), got {self.theta_max_rad}")
-        if self.slide_max_mm <= self.slide_min_mm:
-            raise ConfigError(f"slide_max_mm ({self.slide_max_mm}) must exceed slide_min_mm ({self.slide_min_mm})")
+            check(name, getattr(self, name))
+        require(
+            self.slide_max_mm > self.slide_min_mm,
+            "slide_max_mm",
+            self.slide_max_mm,
+            f"> slide_min_mm ({self.slide_min_mm})",
+        )
         n = self.n_segments
         cables = tuple(self.cables)
         object.__setattr__(self, "cables", cables)
-        for c in cables:
-            if c.segment >= n:
-                raise ConfigError(f"cable at {c.angle_rad:.3f} rad ends on segment {c.segment}, robot has {n}")
+        for i, c in enumerate(cables):
+            check(f"cables[{i}].segment", c.segment, ge=0, le=n - 1, integer=True)
         b = self.actuation_basis()
         if np.linalg.matrix_rank(b) < 2 * n:
             raise ConfigError(
                 "cable routing cannot actuate every segment in 2 DOF "
-                f"(rank {np.linalg.matrix_rank(b)} < {2 * n}); check angles and terminations")
+                f"(rank {np.linalg.matrix_rank(b)} < {2 * n}); check angles and terminations"
+            )
 
     # ---- derived -------------------------------------------------------------------
     @property
     def n_segments(self) -> int:
+        """Number of continuum segments."""
         return len(self.segment_lengths_mm)
 
     @property
     def n_cables(self) -> int:
+        """Number of cables (actuator channels), in ``cables`` order."""
         return len(self.cables)
 
     @property
     def total_length_mm(self) -> float:
+        """Sum of the segment lengths, mm."""
         return float(sum(self.segment_lengths_mm))
-
-    @property
-    def cable_angles_rad(self) -> np.ndarray:
-        return np.array([c.angle_rad for c in self.cables])
-
-    @property
-    def cable_radii_mm(self) -> np.ndarray:
-        return np.array([c.radius_mm for c in self.cables])
-
-    def routing_matrix(self) -> np.ndarray:
-        """M (n_cables x n_segments): 1 where cable j runs through segment k."""
-        m = np.zeros((self.n_cables, self.n_segments))
-        for j, c in enumerate(self.cables):
-            m[j, : c.segment + 1] = 1.0
-        return m
 
     def actuation_basis(self) -> np.ndarray:
         """B (n_cables x 2n): q = -B @ u with u_k = r-free (theta_k cos phi_k, theta_k sin phi_k).
@@ -179,13 +157,16 @@ class RobotGeometry:
 
     # ---- (de)serialisation -----------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (lists for tuples), the inverse of :meth:`from_dict`."""
         d = asdict(self)
         d["segment_lengths_mm"] = list(self.segment_lengths_mm)
         d["cables"] = [asdict(c) for c in self.cables]
+        d["markers"] = layout_to_dict(self.markers)
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "RobotGeometry":
+    def from_dict(cls, data: Mapping[str, Any]) -> RobotGeometry:
+        """Build from a mapping (a TOML/JSON table); unknown keys raise ``ConfigError`` naming them."""
         _from_mapping(cls, data, "geometry")
         kw = dict(data)
         if "cables" in kw:
@@ -196,9 +177,12 @@ class RobotGeometry:
             kw["cables"] = tuple(cables)
         if "segment_lengths_mm" in kw:
             kw["segment_lengths_mm"] = tuple(kw["segment_lengths_mm"])
+        if "markers" in kw:
+            kw["markers"] = layout_from_dict(kw["markers"])
         return cls(**kw)
 
-    def replace(self, **changes: Any) -> "RobotGeometry":
+    def replace(self, **changes: Any) -> RobotGeometry:
+        """A copy with the given fields changed, validated again."""
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d.update(changes)
         return RobotGeometry(**d)

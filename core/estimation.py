@@ -16,6 +16,7 @@ Occlusion, the paper's main limitation, is bridged three ways, best first:
    ``velocity_decay_s``), which stops it overshooting corners.
 ``marker_age_s`` always reports the time since a marker was really seen by the camera.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,13 +26,14 @@ import numpy as np
 
 from .config import RobotGeometry
 from .errors import InvalidInputError
-from .plant import NOZZLE_MARKER_OFFSETS_MM
 from .tracking import tip_angle_from_markers_deg
 from .types import MARKERS, Measurement, TipState
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
+    """Tip estimator tuning: noise levels (mm, mm/s^2), the innovation gate (mm) and time constants (s)."""
+
     accel_sigma_mm_s2: float = 400.0  # white-acceleration process noise
     meas_sigma_mm: float = 0.6
     pseudo_sigma_mm: float = 1.2  # rigid-body pseudo-measurements
@@ -44,14 +46,16 @@ class _Track:
     __slots__ = ("p", "v", "pxx", "pxv", "pvv", "t", "seen_t", "residual")
 
     def __init__(self) -> None:
-        self.p = None
-        self.v = np.zeros(3)
+        self.p: np.ndarray | None = None  # (3,) mm, RCM frame; None until the first measurement
+        self.v = np.zeros(3)  # mm/s
         self.pxx, self.pxv, self.pvv = 1e4, 0.0, 1e4
-        self.t = None
-        self.seen_t = None
-        self.residual = None
+        self.t: float | None = None  # filter time (s) of p and v
+        self.seen_t: float | None = None  # last real (not pseudo) measurement (s)
+        self.residual: np.ndarray | None = None  # low-passed p - model (mm)
 
     def predict(self, t: float, q: float) -> None:
+        if self.p is None or self.t is None:
+            raise RuntimeError("predict on a track that has no measurement yet")
         dt = t - self.t
         if dt <= 0:
             return
@@ -62,6 +66,8 @@ class _Track:
         self.pxx, self.pxv, self.pvv, self.t = pxx, pxv, pvv, t
 
     def correct(self, z: np.ndarray, r: float) -> None:
+        if self.p is None:
+            raise RuntimeError("correct on a track that has no measurement yet")
         s = self.pxx + r
         kx, kv = self.pxx / s, self.pxv / s
         innov = z - self.p
@@ -73,21 +79,24 @@ class _Track:
 class TipEstimator:
     """``update(meas | None, now_s, model_points_mm=None) -> TipState``."""
 
-    def __init__(self, geometry: RobotGeometry, *, config: EstimatorConfig | None = None,
-                 markers: tuple[str, ...] = MARKERS):
+    def __init__(
+        self, geometry: RobotGeometry, *, config: EstimatorConfig | None = None, markers: tuple[str, ...] = MARKERS
+    ):
         self.geometry = geometry
         self.config = config or EstimatorConfig()
         self.markers = tuple(markers)
         self.rejected = 0
         self.reset()
 
-    def reset(self, state: TipState | dict | None = None, now_s: float | None = None) -> None:
+    def reset(self, state: TipState | dict[str, np.ndarray] | None = None, now_s: float | None = None) -> None:
         """Forget everything, or re-seed from a TipState / dict of marker positions (age 0)."""
         self._tracks = {m: _Track() for m in self.markers}
         self._last_theta = 0.0
         if state is None:
             return
-        pts = state if isinstance(state, dict) else {"seg1_tip": state.seg_tips_mm[0], "seg2_tip": state.seg_tips_mm[-1]}
+        pts = (
+            state if isinstance(state, dict) else {"seg1_tip": state.seg_tips_mm[0], "seg2_tip": state.seg_tips_mm[-1]}
+        )
         t0 = float(now_s if now_s is not None else getattr(state, "t_s", 0.0))
         for m, p in pts.items():
             if m in self._tracks:
@@ -107,10 +116,9 @@ class TipEstimator:
                 out[k] = a
         return out
 
-    @staticmethod
-    def _pseudo(pts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _pseudo(self, pts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Complete the nozzle triple seg2_tip - tip_marker_1 - tip_marker_2 from any two."""
-        o1, o2 = NOZZLE_MARKER_OFFSETS_MM
+        o1, o2 = self.geometry.markers.nozzle_offsets_mm
         s, m1, m2 = pts.get("seg2_tip"), pts.get("tip_marker_1"), pts.get("tip_marker_2")
         out = {}
         if s is None and m1 is not None and m2 is not None:
@@ -125,8 +133,13 @@ class TipEstimator:
         return out
 
     # ---- public -------------------------------------------------------------------------
-    def update(self, meas: Measurement | None, now_s: float, *,
-               model_points_mm: dict[str, np.ndarray] | None = None) -> TipState:
+    def update(
+        self, meas: Measurement | None, now_s: float, *, model_points_mm: dict[str, np.ndarray] | None = None
+    ) -> TipState:
+        """Fold one measurement (RCM frame, mm) taken at ``now_s`` (s) into the estimate; ``None`` = no frame.
+
+        Returns the tip state: positions (mm, RCM frame), velocities (mm/s) and per-marker ages (s).
+        ``model_points_mm`` (marker name -> RCM mm) fills markers the camera did not see."""
         if not math.isfinite(now_s):
             raise InvalidInputError(f"now_s must be finite, got {now_s!r}")
         c = self.config
@@ -161,9 +174,11 @@ class TipEstimator:
 
     def _output(self, now_s: float, model: dict[str, np.ndarray] | None) -> TipState:
         c = self.config
-        est, vel, ages = {}, {}, {}
+        est: dict[str, np.ndarray] = {}
+        vel: dict[str, np.ndarray] = {}
+        ages: dict[str, float] = {}
         for name, tr in self._tracks.items():
-            if tr.p is None:
+            if tr.p is None or tr.t is None:  # set together by the first measurement
                 ages[name] = math.inf
                 continue
             age = now_s - tr.seen_t if tr.seen_t is not None else math.inf
@@ -193,8 +208,15 @@ class TipEstimator:
         valid = all(self._tracks[m].p is not None for m in self.markers) and bool(np.all(np.isfinite(tips)))
         if not valid:
             tips = np.nan_to_num(tips, nan=0.0)
-        return TipState(t_s=now_s, seg_tips_mm=tips, seg_tip_vel_mm_s=vels, tip_angle_deg=self._last_theta,
-                        marker_age_s=ages, valid=valid, tip_direction=direction)
+        return TipState(
+            t_s=now_s,
+            seg_tips_mm=tips,
+            seg_tip_vel_mm_s=vels,
+            tip_angle_deg=self._last_theta,
+            marker_age_s=ages,
+            valid=valid,
+            tip_direction=direction,
+        )
 
     def markers_mm(self) -> dict[str, np.ndarray]:
         """Last filtered position of every marker (at its own filter time)."""

@@ -6,11 +6,13 @@ the two together to ~1e-13 mm) with plain floats: one configuration costs ~2 us 
 model markers). u_k = theta_k (cos phi_k, sin phi_k), so phi's sine and cosine are u_k / theta_k
 (no atan2 round trip); theta = 0 is the straight segment whatever phi.
 """
+
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .config import RobotGeometry
 from .errors import InvalidInputError
@@ -41,17 +43,20 @@ class TwoSegmentFK:
         vc = ct - 1.0
         return cp * cp * vc + 1.0, cp * sp * vc, cp * st, sp * sp * vc + 1.0, sp * st, -cp * st, -sp * st, ct
 
-    def pose(self, u, h_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    def pose(self, u: ArrayLike, h_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        """Tip position (3,) mm in the RCM frame and tip rotation (3, 3) (RCM frame from tip frame) for
+        curvature coordinates ``u`` = (a1, b1, a2, b2) rad and slide ``h_mm``."""
         tip1, tip2, _ = self.tips_and_tangent(u, h_mm)
-        a1, b1, a2, b2 = (float(x) for x in u)
+        a1, b1, a2, b2 = (float(x) for x in np.asarray(u, float))
         r1 = self._rotation(*self._segment(a1, b1, self._l1)[:4])
         r2 = self._rotation(*self._segment(a2, b2, self._l2)[:4])
         m1 = np.array(((r1[0], r1[1], r1[2]), (r1[1], r1[3], r1[4]), (r1[5], r1[6], r1[7])))
         m2 = np.array(((r2[0], r2[1], r2[2]), (r2[1], r2[3], r2[4]), (r2[5], r2[6], r2[7])))
         return np.array((tip1, tip2)), m1 @ m2
 
-    def tips_and_tangent(self, u, h_mm: float) -> tuple[tuple[float, float, float], ...]:
-        a1, b1, a2, b2 = (float(x) for x in u)
+    def tips_and_tangent(self, u: ArrayLike, h_mm: float) -> tuple[tuple[float, float, float], ...]:
+        """Segment-1 tip, segment-2 tip (mm, RCM frame) and the unit tip tangent for ``u`` and ``h_mm``."""
+        a1, b1, a2, b2 = (float(x) for x in np.asarray(u, float))
         if not all(map(math.isfinite, (a1, b1, a2, b2, h_mm))):
             raise InvalidInputError("u/h contains NaN or infinity")  # as forward() does
         cp, sp, ct, st, rad, ax = self._segment(a1, b1, self._l1)
@@ -61,7 +66,10 @@ class TwoSegmentFK:
         tx, ty, tz = cq * st2, sq * st2, ct2  # segment 2's tangent in its base frame
         zb = self._base_mm + float(h_mm)
         tip1 = (rad * cp, rad * sp, ax + zb)
-        tip2 = (rad * cp + r00 * px + r01 * py + r02 * pz, rad * sp + r01 * px + r11 * py + r12 * pz,
-                ax + r20 * px + r21 * py + r22 * pz + zb)
+        tip2 = (
+            rad * cp + r00 * px + r01 * py + r02 * pz,
+            rad * sp + r01 * px + r11 * py + r12 * pz,
+            ax + r20 * px + r21 * py + r22 * pz + zb,
+        )
         tangent = (r00 * tx + r01 * ty + r02 * tz, r01 * tx + r11 * ty + r12 * tz, r20 * tx + r21 * ty + r22 * tz)
         return tip1, tip2, tangent

@@ -9,17 +9,21 @@ theta_max < 2.33 rad, so a target's theta follows from one monotone 1-D equation
 Newton (concave from the left: it never overshoots), phi_1 = atan2(y, x), and the slide makes up
 the height: h = z - rcm_to_base - z_p(theta)  (eq. 26).
 """
+
 from __future__ import annotations
 
 import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .config import RobotGeometry
 from .errors import InvalidInputError, UnreachableError
 from .kinematics import sin_over, versine_over
+from .types import BoolArray, FloatArray
 
 NEWTON_STEPS = 1  # after the polynomial seed
 
@@ -31,7 +35,7 @@ def _require_vertical_geometry(geometry: RobotGeometry) -> None:
         raise InvalidInputError("theta_max_rad must be < 2.3 rad for a monotone verticalised workspace")
 
 
-def wrap_angle(a):
+def wrap_angle(a: ArrayLike) -> np.ndarray:
     """Wrap to (-pi, pi]."""
     a = np.asarray(a, dtype=float)
     w = np.mod(a + np.pi, 2 * np.pi) - np.pi
@@ -40,10 +44,11 @@ def wrap_angle(a):
 
 def _opposite_plane(phi1: np.ndarray) -> np.ndarray:
     """phi1 + pi wrapped to (-pi, pi], for phi1 already in [-pi, pi] (eq. 24, sgn(0) taken as +1)."""
-    return np.where(phi1 > 0, phi1 - np.pi, phi1 + np.pi)
+    out: np.ndarray = np.where(phi1 > 0, phi1 - np.pi, phi1 + np.pi)
+    return out
 
 
-def vertical_psi(theta, phi1) -> np.ndarray:
+def vertical_psi(theta: ArrayLike, phi1: ArrayLike) -> np.ndarray:
     """psi = (theta, phi1, theta, phi1 + pi) for the two-segment verticalised strategy."""
     theta, phi1 = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi1, float))
     phi1 = wrap_angle(phi1)
@@ -59,7 +64,7 @@ def _seed_coefficients(theta_max_rad: float) -> np.ndarray:
     return np.polynomial.polynomial.polyfit(c * c, th / c, 12)
 
 
-def theta_from_radius(geometry: RobotGeometry, rho_mm) -> np.ndarray:
+def theta_from_radius(geometry: RobotGeometry, rho_mm: ArrayLike) -> np.ndarray:
     """Solve L (1 - cos theta)/theta = rho for theta in [0, theta_max] (rho already in range).
 
     A polynomial seed (error ~1e-7 rad) refined by Newton on the half-angle form
@@ -79,7 +84,8 @@ def theta_from_radius(geometry: RobotGeometry, rho_mm) -> np.ndarray:
         ch = np.cos(0.5 * t)
         f = 2.0 * sh * sh / t
         theta = theta - (f - c) * t / (2.0 * sh * ch - f)
-    return np.clip(theta, 0.0, geometry.theta_max_rad)
+    out: np.ndarray = np.clip(theta, 0.0, geometry.theta_max_rad)
+    return out
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,7 @@ class PlaneReach:
 
     @property
     def empty(self) -> bool:
+        """True when no verticalised configuration reaches this plane."""
         return not self.theta_max_rad >= self.theta_min_rad
 
 
@@ -129,8 +136,7 @@ def plane_reach_mm(geometry: RobotGeometry, z_mm: float) -> PlaneReach:
         return PlaneReach(z, math.nan, math.nan, math.nan, math.nan)
     t_lo = _theta_for_height(geometry, zp_max) if zp_max < total else 0.0
     t_hi = _theta_for_height(geometry, zp_min) if zp_min > sinc_lo else geometry.theta_max_rad
-    rho = lambda t: float(versine_over(t)) * total
-    return PlaneReach(z, t_lo, t_hi, rho(t_lo), rho(t_hi))
+    return PlaneReach(z, t_lo, t_hi, float(versine_over(t_lo)) * total, float(versine_over(t_hi)) * total)
 
 
 @dataclass(frozen=True)
@@ -143,7 +149,8 @@ class IKResult:
     reachable: np.ndarray  # (...,) bool: target reached without projection
     projection_mm: np.ndarray  # (...,) distance from target to tip_mm (0 where reachable)
 
-    def report(self) -> dict:
+    def report(self) -> dict[str, Any]:
+        """JSON-ready summary: point count, unreachable indices and the largest projection (mm)."""
         idx = np.flatnonzero(~np.asarray(self.reachable).ravel())
         return {
             "n_points": int(np.asarray(self.reachable).size),
@@ -153,7 +160,7 @@ class IKResult:
         }
 
 
-def _check_points(points_mm) -> np.ndarray:
+def _check_points(points_mm: ArrayLike) -> np.ndarray:
     p = np.asarray(points_mm, dtype=float)
     if p.shape[-1:] != (3,):
         raise InvalidInputError(f"target points must have shape (..., 3) (x, y, z mm), got {p.shape}")
@@ -180,14 +187,42 @@ def _project(geometry: RobotGeometry, rho: np.ndarray, z: np.ndarray) -> np.ndar
         best = np.take_along_axis(grid, i[..., None], -1)[..., 0]
         lo = np.clip(best - step, 0.0, geometry.theta_max_rad)
         hi = np.clip(best + step, 0.0, geometry.theta_max_rad)
-    return 0.5 * (lo + hi)
+    out: np.ndarray = 0.5 * (lo + hi)
+    return out
 
 
-def ik_vertical(geometry: RobotGeometry, points_mm, *, project: bool = True) -> IKResult:
-    """Exact verticalised IK for targets (..., 3) in the RCM frame.
+def _unreachable(
+    geometry: RobotGeometry, p: FloatArray, ok: BoolArray, rho: FloatArray, rho_max: float, h: FloatArray
+) -> UnreachableError:
+    """The error naming (up to five of) the targets outside the workspace, and why each is."""
+    bad = [tuple(int(i) for i in idx) for idx in np.argwhere(~ok)]
+    shown = []
+    for idx in bad[:5]:
+        x, y, z = (round(float(v), 3) for v in p[idx])
+        if rho[idx] > rho_max:
+            why = f"radius {float(rho[idx]):.2f} mm > {rho_max:.2f} mm"
+        else:
+            why = f"needs slide h {float(h[idx]):.2f} mm outside [{geometry.slide_min_mm}, {geometry.slide_max_mm}] mm"
+        shown.append(f"#{idx[0] if len(idx) == 1 else list(idx)} ({x}, {y}, {z}) mm: {why}")
+    more = f"; and {len(bad) - 5} more" if len(bad) > 5 else ""
+    return UnreachableError(
+        f"{len(bad)} target(s) outside the verticalised workspace (pass project=True to project them): "
+        + "; ".join(shown)
+        + more,
+        indices=tuple(bad),
+        points_mm=tuple((float(a), float(b), float(c)) for a, b, c in (p[i] for i in bad)),
+    )
 
-    Unreachable targets are projected to the nearest reachable tip and flagged (``reachable``
-    False, ``projection_mm`` > 0) when ``project``; otherwise UnreachableError names them.
+
+def ik_vertical(geometry: RobotGeometry, points_mm: ArrayLike, *, project: bool = False) -> IKResult:
+    """Exact verticalised IK for tip targets ``points_mm`` (..., 3): x, y, z in mm, RCM frame.
+
+    Returns the configuration ``psi_rad`` (..., 4) = (theta1, phi1, theta2, phi2) in rad (phi2
+    in segment 1's tip frame) and the slide ``h_mm`` (...). By default a target outside the
+    verticalised workspace (radius beyond theta_max, or a height the slide cannot reach) raises
+    :class:`UnreachableError` naming the out-of-reach points: a surgical target is never moved
+    silently. ``project=True`` instead projects each such target to the nearest reachable tip and
+    flags it (``reachable`` False, ``projection_mm`` > 0, ``tip_mm`` the projected tip).
     """
     _require_vertical_geometry(geometry)
     p = _check_points(points_mm)
@@ -205,10 +240,7 @@ def ik_vertical(geometry: RobotGeometry, points_mm, *, project: bool = True) -> 
     all_ok = bool(np.all(ok))
     if not all_ok:
         if not project:
-            bad = np.argwhere(~ok)
-            raise UnreachableError(
-                f"{bad.shape[0]} target(s) outside the verticalised workspace, first at index "
-                f"{bad[0].tolist()}: {p[tuple(bad[0])].tolist()}")
+            raise _unreachable(geometry, p, ok, rho, rho_max, h)
         theta = np.where(ok, theta, _project(geometry, rho, z))
         zp = total * sin_over(theta)
         h = np.where(ok, h, z - geometry.rcm_to_base_mm - zp)
@@ -218,8 +250,7 @@ def ik_vertical(geometry: RobotGeometry, points_mm, *, project: bool = True) -> 
         proj = np.zeros(rho.shape)
     else:
         r_reached = total * versine_over(theta)
-        tip = np.stack([r_reached * np.cos(phi1), r_reached * np.sin(phi1),
-                        geometry.rcm_to_base_mm + h + zp], axis=-1)
+        tip = np.stack([r_reached * np.cos(phi1), r_reached * np.sin(phi1), geometry.rcm_to_base_mm + h + zp], axis=-1)
         proj = np.where(ok, 0.0, np.linalg.norm(tip - p, axis=-1))
     psi = np.empty(theta.shape + (4,))
     psi[..., 0] = theta
@@ -239,12 +270,20 @@ class PointIK:
         self._rho_max = self._total * float(versine_over(geometry.theta_max_rad))
         self._coef = [float(a) for a in _seed_coefficients(geometry.theta_max_rad)[::-1]]
 
+    def _projected(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, float, float, float, float]:
+        r = ik_vertical(self._g, [x_mm, y_mm, z_mm], project=True)
+        t1, p1, t2, p2 = (float(v) for v in r.psi_rad)
+        return t1, p1, t2, p2, float(r.h_mm)
+
     def solve(self, x_mm: float, y_mm: float, z_mm: float) -> tuple[float, float, float, float, float]:
-        """Returns (theta1, phi1, theta2, phi2, h). Falls back to the vector path if unreachable."""
+        """(theta1, phi1, theta2, phi2) rad and h mm for a tip target (x, y, z) mm in the RCM frame.
+
+        An unreachable target is projected (``ik_vertical(..., project=True)``): callers that must
+        refuse one check reachability first (:func:`plane_reach_mm`).
+        """
         rho = math.hypot(x_mm, y_mm)
         if not (rho <= self._rho_max) or not math.isfinite(z_mm):
-            r = ik_vertical(self._g, [x_mm, y_mm, z_mm])
-            return (*map(float, r.psi_rad), float(r.h_mm))
+            return self._projected(x_mm, y_mm, z_mm)
         c = rho / self._total
         u = c * c
         acc = 0.0
@@ -259,8 +298,7 @@ class PointIK:
         zp = self._total * (math.sin(t) / t if t > 1e-8 else 1.0 - t * t / 6)
         h = z_mm - self._g.rcm_to_base_mm - zp
         if not (self._g.slide_min_mm - 1e-9 <= h <= self._g.slide_max_mm + 1e-9):
-            r = ik_vertical(self._g, [x_mm, y_mm, z_mm])
-            return (*map(float, r.psi_rad), float(r.h_mm))
+            return self._projected(x_mm, y_mm, z_mm)
         phi1 = math.atan2(y_mm, x_mm)
         phi2 = phi1 + math.pi if phi1 <= 0 else phi1 - math.pi
         if phi2 == -math.pi:

@@ -6,11 +6,13 @@ paper's "sort descend" must mean ascending distance, i.e. the nearest), the pseu
 smoothed with a Savitzky-Golay filter, and the slide makes up the height: h = z_d - z_pseudo.
 Its error is the library spacing plus smoothing bias; :mod:`vertip.core.ik` is exact.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.signal import savgol_filter
 
 from .config import RobotGeometry
@@ -28,7 +30,8 @@ class PointCloudLibrary:
     phi1_rad: np.ndarray  # (n,)
 
     @classmethod
-    def generate(cls, geometry: RobotGeometry, *, n_points: int = 40_000, seed: int = 0) -> "PointCloudLibrary":
+    def generate(cls, geometry: RobotGeometry, *, n_points: int = 40_000, seed: int = 0) -> PointCloudLibrary:
+        """Sample ``n_points`` verticalised configurations (seeded) and their tip points (mm, RCM frame)."""
         rng = np.random.default_rng(seed)
         theta = rng.uniform(0.0, geometry.theta_max_rad, n_points)
         phi1 = rng.uniform(-np.pi, np.pi, n_points)
@@ -38,6 +41,9 @@ class PointCloudLibrary:
 
 @dataclass(frozen=True)
 class Algorithm1Result:
+    """The paper's Algorithm 1 output per path point: configuration psi (rad), slide h (mm) and the
+    smoothed pseudo path (mm, base frame)."""
+
     psi_rad: np.ndarray  # (m, 4)
     h_mm: np.ndarray  # (m,)
     pseudo_path_mm: np.ndarray  # (m, 3) smoothed, base frame
@@ -49,8 +55,9 @@ def nearest_index(lib: PointCloudLibrary, x_mm: float, y_mm: float) -> int:
     return int(np.argmin(d))
 
 
-def algorithm1(geometry: RobotGeometry, lib: PointCloudLibrary, desired_mm, *, window: int = 7,
-               order: int = 3) -> Algorithm1Result:
+def algorithm1(
+    geometry: RobotGeometry, lib: PointCloudLibrary, desired_mm: ArrayLike, *, window: int = 7, order: int = 3
+) -> Algorithm1Result:
     """Run Algorithm 1 on a path (m, 3) in the RCM frame, one point at a time as the paper does."""
     p = np.asarray(desired_mm, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):

@@ -8,11 +8,13 @@ R = Rz(phi) Ry(theta) Rz(-phi) (eq. 12), which has no twist about the backbone.
 The exact tip position (3) is evaluated through sinc functions, so it is exact and smooth at
 theta -> 0 without the paper's Taylor form (4); (4) stays available as model="taylor".
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .config import RobotGeometry
 from .errors import InvalidInputError
@@ -21,18 +23,20 @@ MODELS = ("exact", "taylor")
 
 
 # ---- scalar shape functions (stable at theta = 0) ---------------------------------------
-def sin_over(theta: np.ndarray) -> np.ndarray:
+def sin_over(theta: ArrayLike) -> np.ndarray:
     """sin(theta)/theta."""
-    return np.sinc(np.asarray(theta) / np.pi)
+    out: np.ndarray = np.sinc(np.asarray(theta) / np.pi)
+    return out
 
 
-def versine_over(theta: np.ndarray) -> np.ndarray:
+def versine_over(theta: ArrayLike) -> np.ndarray:
     """(1 - cos theta)/theta = (theta/2) * sinc(theta/2)^2."""
     t = np.asarray(theta)
-    return 0.5 * t * np.sinc(t / (2 * np.pi)) ** 2
+    out: np.ndarray = 0.5 * t * np.sinc(t / (2 * np.pi)) ** 2
+    return out
 
 
-def d_sin_over(theta: np.ndarray) -> np.ndarray:
+def d_sin_over(theta: ArrayLike) -> np.ndarray:
     """d/dtheta of sin(theta)/theta = (cos theta - sin theta/theta)/theta (series near 0)."""
     t = np.asarray(theta, dtype=float)
     small = np.abs(t) < 1e-2
@@ -43,18 +47,21 @@ def d_sin_over(theta: np.ndarray) -> np.ndarray:
     return np.where(small, series, direct)
 
 
-def d_versine_over(theta: np.ndarray) -> np.ndarray:
+def d_versine_over(theta: ArrayLike) -> np.ndarray:
     """d/dtheta of (1-cos theta)/theta = sin(theta)/theta - (1-cos theta)/theta^2."""
     t = np.asarray(theta)
-    return sin_over(t) - 0.5 * np.sinc(t / (2 * np.pi)) ** 2
+    out: np.ndarray = sin_over(t) - 0.5 * np.sinc(t / (2 * np.pi)) ** 2
+    return out
 
 
-def _taylor_versine_over(t):
-    return t * (t**4 - 30 * t**2 + 360) / 720.0
+def _taylor_versine_over(t: np.ndarray) -> np.ndarray:
+    out: np.ndarray = t * (t**4 - 30 * t**2 + 360) / 720.0
+    return out
 
 
-def _taylor_sin_over(t):
-    return (t**4 - 20 * t**2 + 120) / 120.0
+def _taylor_sin_over(t: np.ndarray) -> np.ndarray:
+    out: np.ndarray = (t**4 - 20 * t**2 + 120) / 120.0
+    return out
 
 
 def _check_model(model: str) -> None:
@@ -63,7 +70,9 @@ def _check_model(model: str) -> None:
 
 
 # ---- one segment --------------------------------------------------------------------------
-def segment_position(length_mm: float, theta: np.ndarray, phi: np.ndarray, model: str = "exact") -> np.ndarray:
+def segment_position(
+    length_mm: float | np.ndarray, theta: ArrayLike, phi: ArrayLike, model: str = "exact"
+) -> np.ndarray:
     """Tip position of one segment in its base frame, eq. (3) (exact) or (4) (taylor). (..., 3) mm."""
     _check_model(model)
     theta = np.asarray(theta, dtype=float)
@@ -76,7 +85,7 @@ def segment_position(length_mm: float, theta: np.ndarray, phi: np.ndarray, model
     return np.stack([radial * np.cos(phi), radial * np.sin(phi), axial * np.ones_like(phi)], axis=-1)
 
 
-def segment_rotation(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+def segment_rotation(theta: ArrayLike, phi: ArrayLike) -> np.ndarray:
     """R_k^{k-1} = Rz(phi) Ry(theta) Rz(-phi), eq. (12). (..., 3, 3)."""
     theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
@@ -93,7 +102,7 @@ def segment_rotation(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     return r
 
 
-def _rotation_partials(theta, phi):
+def _rotation_partials(theta: ArrayLike, phi: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """dR/dtheta and dR/dphi of eq. (12). Each (..., 3, 3)."""
     theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
@@ -113,7 +122,7 @@ def _rotation_partials(theta, phi):
     return dt, dp
 
 
-def segment_config_from_position(p_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def segment_config_from_position(p_mm: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Inverse (5): (theta, phi) from a segment tip position in its base frame.
 
     theta = 2*atan2(rho, z) is the same as 2*arccos(|z|/|p|) for z > 0 but keeps full precision
@@ -126,7 +135,7 @@ def segment_config_from_position(p_mm: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return 2.0 * np.arctan2(rho, p[..., 2]), np.arctan2(p[..., 1], p[..., 0])
 
 
-def segment_position_jacobian(length_mm: float, theta, phi) -> np.ndarray:
+def segment_position_jacobian(length_mm: float, theta: ArrayLike, phi: ArrayLike) -> np.ndarray:
     """d p_k^{k-1} / d(theta, phi), (..., 3, 2). Exact derivative of (3)."""
     theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
     g, dg, ds = versine_over(theta), d_versine_over(theta), d_sin_over(theta)
@@ -141,7 +150,9 @@ def segment_position_jacobian(length_mm: float, theta, phi) -> np.ndarray:
     return j
 
 
-def segment_velocity(length_mm: float, theta, phi, theta_dot, phi_dot) -> tuple[np.ndarray, np.ndarray]:
+def segment_velocity(
+    length_mm: float, theta: ArrayLike, phi: ArrayLike, theta_dot: ArrayLike, phi_dot: ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
     """Linear and angular tip velocity of one segment in its base frame (mm/s, rad/s).
 
     Linear: exact time derivative of (3) (the paper's (17) is the derivative of the Taylor form
@@ -152,29 +163,41 @@ def segment_velocity(length_mm: float, theta, phi, theta_dot, phi_dot) -> tuple[
     """
     j = segment_position_jacobian(length_mm, theta, phi)
     v = j[..., 0] * np.asarray(theta_dot)[..., None] + j[..., 1] * np.asarray(phi_dot)[..., None]
-    theta, phi, theta_dot, phi_dot = np.broadcast_arrays(*(np.asarray(a, float) for a in (theta, phi, theta_dot, phi_dot)))
+    theta, phi, theta_dot, phi_dot = np.broadcast_arrays(
+        *(np.asarray(a, float) for a in (theta, phi, theta_dot, phi_dot))
+    )
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
-    w = np.stack([
-        -theta_dot * sp - phi_dot * cp * st,
-        theta_dot * cp - phi_dot * sp * st,
-        phi_dot * (1.0 - ct),
-    ], axis=-1)
+    w = np.stack(
+        [
+            -theta_dot * sp - phi_dot * cp * st,
+            theta_dot * cp - phi_dot * sp * st,
+            phi_dot * (1.0 - ct),
+        ],
+        axis=-1,
+    )
     return v, w
 
 
-def tangent_angular_velocity_paper(theta, phi, theta_dot, phi_dot) -> np.ndarray:
+def tangent_angular_velocity_paper(
+    theta: ArrayLike, phi: ArrayLike, theta_dot: ArrayLike, phi_dot: ArrayLike
+) -> np.ndarray:
     """Eq. (18): T x dT/dt, the torsion-free part of the angular velocity (for comparison)."""
-    theta, phi, theta_dot, phi_dot = np.broadcast_arrays(*(np.asarray(a, float) for a in (theta, phi, theta_dot, phi_dot)))
+    theta, phi, theta_dot, phi_dot = np.broadcast_arrays(
+        *(np.asarray(a, float) for a in (theta, phi, theta_dot, phi_dot))
+    )
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
-    return np.stack([
-        -theta_dot * sp - phi_dot * cp * ct * st,
-        theta_dot * cp - phi_dot * ct * sp * st,
-        phi_dot * st * st,
-    ], axis=-1)
+    return np.stack(
+        [
+            -theta_dot * sp - phi_dot * cp * ct * st,
+            theta_dot * cp - phi_dot * ct * sp * st,
+            phi_dot * st * st,
+        ],
+        axis=-1,
+    )
 
 
 # ---- whole robot ---------------------------------------------------------------------------
-def check_psi(geometry: RobotGeometry, psi) -> np.ndarray:
+def check_psi(geometry: RobotGeometry, psi: ArrayLike) -> np.ndarray:
     """Validate a configuration array (..., 2n): finite, theta >= 0."""
     psi = np.asarray(psi, dtype=float)
     n2 = 2 * geometry.n_segments
@@ -197,17 +220,20 @@ class RobotPose:
 
     @property
     def tip_mm(self) -> np.ndarray:
+        """Distal tip (..., 3) mm, RCM frame."""
         return self.seg_tips_mm[..., -1, :]
 
     @property
     def tip_rotation(self) -> np.ndarray:
+        """Distal tip frame R (..., 3, 3), RCM orientation; its z column is the tip tangent."""
         return self.seg_rotations[..., -1, :, :]
 
     @property
     def tip_angle_deg(self) -> np.ndarray:
         """Θ: angle between the tip tangent (third column of R) and +z, degrees."""
         t = self.tip_rotation[..., :, 2]
-        return np.degrees(np.arctan2(np.hypot(t[..., 0], t[..., 1]), t[..., 2]))
+        out: np.ndarray = np.degrees(np.arctan2(np.hypot(t[..., 0], t[..., 1]), t[..., 2]))
+        return out
 
     def transform(self, k: int = -1) -> np.ndarray:
         """H_k^RCM as (..., 4, 4) homogeneous matrices, eq. (21) shifted by the shaft."""
@@ -219,7 +245,9 @@ class RobotPose:
         return h
 
 
-def _chain(geometry: RobotGeometry, psi: np.ndarray, model: str):
+def _chain(
+    geometry: RobotGeometry, psi: np.ndarray, model: str
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """Recursion (19)-(20) in the proximal base frame. Returns local pieces and globals."""
     n = geometry.n_segments
     p_loc, r_loc = [], []
@@ -234,7 +262,7 @@ def _chain(geometry: RobotGeometry, psi: np.ndarray, model: str):
     return p_loc, r_loc, p_glob, r_glob
 
 
-def forward(geometry: RobotGeometry, psi, h_mm=0.0, *, model: str = "exact") -> RobotPose:
+def forward(geometry: RobotGeometry, psi: ArrayLike, h_mm: ArrayLike = 0.0, *, model: str = "exact") -> RobotPose:
     """Forward kinematics in the RCM frame: tip = (0, 0, rcm_to_base + h) + p_n^0 (eq. 26)."""
     _check_model(model)
     psi = check_psi(geometry, psi)
@@ -245,10 +273,12 @@ def forward(geometry: RobotGeometry, psi, h_mm=0.0, *, model: str = "exact") -> 
     base_z = geometry.rcm_to_base_mm + h
     tips = np.stack(p_glob, axis=-2)
     tips = tips + np.stack([np.zeros_like(base_z), np.zeros_like(base_z), base_z], axis=-1)[..., None, :]
-    return RobotPose(seg_tips_mm=tips, seg_rotations=np.stack(r_glob, axis=-3), base_z_mm=np.broadcast_to(base_z, tips.shape[:-2]))
+    return RobotPose(
+        seg_tips_mm=tips, seg_rotations=np.stack(r_glob, axis=-3), base_z_mm=np.broadcast_to(base_z, tips.shape[:-2])
+    )
 
 
-def tip_jacobians(geometry: RobotGeometry, psi) -> np.ndarray:
+def tip_jacobians(geometry: RobotGeometry, psi: ArrayLike) -> np.ndarray:
     """d(segment tip k position)/d psi for every k: (..., n, 3, 2n), RCM frame (h not included;
     d tip/d h = e_z for every tip)."""
     psi = check_psi(geometry, psi)
@@ -266,29 +296,45 @@ def tip_jacobians(geometry: RobotGeometry, psi) -> np.ndarray:
             else:
                 # tip m = p_k^0 + R_k^0 (p_m^0 - p_k^0 in k's frame): only R_k^{k-1} depends on psi_k
                 rel = np.einsum("...ji,...j->...i", r_glob[k], p_glob[m] - p_glob[k])
-                d = np.stack([np.einsum("...ij,...j->...i", dr_t, rel), np.einsum("...ij,...j->...i", dr_p, rel)], axis=-1) + jp
+                d = (
+                    np.stack(
+                        [np.einsum("...ij,...j->...i", dr_t, rel), np.einsum("...ij,...j->...i", dr_p, rel)], axis=-1
+                    )
+                    + jp
+                )
             if r_before is not None:
                 d = r_before @ d
             jac[..., m, :, 2 * k : 2 * k + 2] = d
     return jac
 
 
-def tip_velocity(geometry: RobotGeometry, psi, psi_dot, h_dot_mm_s=0.0) -> tuple[np.ndarray, np.ndarray]:
+def tip_velocity(
+    geometry: RobotGeometry, psi: ArrayLike, psi_dot: ArrayLike, h_dot_mm_s: ArrayLike = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Linear and angular velocity of the last tip in the RCM frame via recursion (22)-(23)."""
     psi = check_psi(geometry, psi)
     psi_dot = np.asarray(psi_dot, dtype=float)
     n = geometry.n_segments
     p_loc, r_loc, p_glob, r_glob = _chain(geometry, psi, "exact")
-    v = w = None
+    v = w = np.zeros(3)  # both set from segment 0 on the first pass
     for k in range(n):
-        vk, wk = segment_velocity(geometry.segment_lengths_mm[k], psi[..., 2 * k], psi[..., 2 * k + 1],
-                                  psi_dot[..., 2 * k], psi_dot[..., 2 * k + 1])
+        vk, wk = segment_velocity(
+            geometry.segment_lengths_mm[k],
+            psi[..., 2 * k],
+            psi[..., 2 * k + 1],
+            psi_dot[..., 2 * k],
+            psi_dot[..., 2 * k + 1],
+        )
         if k == 0:
             v, w = vk, wk
         else:
             rprev = r_glob[k - 1]
             # R_dot p = w x (R p) with w the previous frame's angular velocity in the base frame
-            v = v + np.cross(w, np.einsum("...ij,...j->...i", rprev, p_loc[k])) + np.einsum("...ij,...j->...i", rprev, vk)
+            v = (
+                v
+                + np.cross(w, np.einsum("...ij,...j->...i", rprev, p_loc[k]))
+                + np.einsum("...ij,...j->...i", rprev, vk)
+            )
             w = w + np.einsum("...ij,...j->...i", rprev, wk)
     v = v + np.asarray(h_dot_mm_s)[..., None] * np.array([0.0, 0.0, 1.0])
     return v, w
@@ -303,14 +349,15 @@ def _u(psi: np.ndarray) -> np.ndarray:
     return u
 
 
-def cables_from_config(geometry: RobotGeometry, psi) -> np.ndarray:
+def cables_from_config(geometry: RobotGeometry, psi: ArrayLike) -> np.ndarray:
     """Cable displacements q (..., n_cables) mm, eq. (6) generalised to any routing:
     q_j = -sum_{k through which cable j runs} r_j theta_k cos(phi_k - a_j). Negative = pulled."""
     psi = check_psi(geometry, psi)
-    return -np.einsum("jc,...c->...j", geometry.actuation_basis(), _u(psi))
+    out: np.ndarray = -np.einsum("jc,...c->...j", geometry.actuation_basis(), _u(psi))
+    return out
 
 
-def config_from_cables(geometry: RobotGeometry, q_mm) -> np.ndarray:
+def config_from_cables(geometry: RobotGeometry, q_mm: ArrayLike) -> np.ndarray:
     """Inverse of (6) for any routing: least squares on the linear map q = -B u, then
     theta_k = |u_k|, phi_k = atan2 (generalises (10)-(11)). Returns psi (..., 2n)."""
     q = np.asarray(q_mm, dtype=float)
@@ -325,7 +372,7 @@ def config_from_cables(geometry: RobotGeometry, q_mm) -> np.ndarray:
     return psi
 
 
-def config_from_cables_paper(q3_mm, radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def config_from_cables_paper(q3_mm: ArrayLike, radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Eqs. (10)-(11) verbatim for one segment with cables at 0, -120, -240 deg."""
     q = np.asarray(q3_mm, dtype=float)
     q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
@@ -334,7 +381,7 @@ def config_from_cables_paper(q3_mm, radius_mm: float) -> tuple[np.ndarray, np.nd
     return theta, phi
 
 
-def actuation_jacobian(geometry: RobotGeometry, psi) -> np.ndarray:
+def actuation_jacobian(geometry: RobotGeometry, psi: ArrayLike) -> np.ndarray:
     """J_q_psi = dq/dpsi (..., n_cables, 2n); for the paper routing it is A diag(J1, J2) of (30)
     (rows ordered proximal cables first, so A = [[I, 0], [I, I]])."""
     psi = check_psi(geometry, psi)

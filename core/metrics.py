@@ -1,7 +1,11 @@
 """Tracking metrics in the layout of the paper's Tables I and II."""
+
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import InvalidInputError
 
@@ -21,7 +25,7 @@ PAPER_TABLE_II = {
 }
 
 
-def percentile(values, q: float, ndigits: int | None = None) -> float | None:
+def percentile(values: Iterable[float] | np.ndarray, q: float, ndigits: int | None = None) -> float | None:
     """The q-th percentile of ``values`` (an array, or any iterable of numbers: a deque another
     thread appends to is copied with list() first, which is atomic), or None when empty."""
     a = np.asarray(values if isinstance(values, np.ndarray) else list(values), float)
@@ -36,7 +40,9 @@ def _rmse_over_trials(sq: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.mean(sq, axis=-1))))
 
 
-def rmse_table(desired_mm, measured_mm, theta_deg, theta_desired_deg=0.0) -> dict[str, float]:
+def rmse_table(
+    desired_mm: ArrayLike, measured_mm: ArrayLike, theta_deg: ArrayLike, theta_desired_deg: ArrayLike = 0.0
+) -> dict[str, float]:
     """RMSE per axis, of the position error norm, and of Θ over N trials of m nodes.
 
     desired_mm, measured_mm: (N, m, 3) or (m, 3); theta_deg: (N, m) or (m,).
@@ -67,5 +73,8 @@ def format_table(rows: dict[str, dict[str, float]], *, title: str = "RMSE") -> s
     head = f"{title:<16}{'X (mm)':>10}{'Y (mm)':>10}{'Z (mm)':>10}{'|p| (mm)':>10}{'Θ (°)':>10}"
     lines = [head]
     for name, r in rows.items():
-        lines.append(f"{name:<16}" + "".join(f"{r.get(k, float('nan')):>10.4f}" for k in ("x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg")))
+        lines.append(
+            f"{name:<16}"
+            + "".join(f"{r.get(k, float('nan')):>10.4f}" for k in ("x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg"))
+        )
     return "\n".join(lines)

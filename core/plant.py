@@ -16,8 +16,15 @@ Deviations from the model, in the order the signal meets them (all in ``PlantPar
    (the hanging body is pulled back toward the vertical);
 7. viscoelastic first-order lag with time constant ``lag_s`` on u (singularity-free);
 8. segment-length mismatch: true lengths = model lengths + ``length_delta_mm``; slide offset
-   ``slide_offset_mm`` between commanded and real insertion.
+   ``slide_offset_mm`` between commanded and real insertion;
+9. curvature non-uniformity: each segment is two equal-length arcs in one plane whose bending
+   angles are theta (1 + ``curvature_skew``) / 2 and theta (1 - ``curvature_skew``) / 2 (> 0: the
+   proximal half bends more, as tendon friction makes it); the tip orientation keeps theta.
+
+Scenario names (``ideal``, ``paper``, ``harsh``, ``cosserat``, ``random:SEED``) resolve in
+:mod:`vertip.core.plants.registry`.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,11 +38,13 @@ from .config import RobotGeometry
 from .errors import InvalidInputError
 from .fastkin import TwoSegmentFK
 from .kinematics import segment_position, segment_rotation
+from .markers import DEFAULT_MARKER_LAYOUT
+from .validation import check, check_each
 
 SCENARIOS = ("ideal", "paper", "harsh")
 
 # Marker layout along the body (also used by the sim camera and the tracker's default specs).
-NOZZLE_MARKER_OFFSETS_MM = (11.0, 27.0)  # tip_marker_1, tip_marker_2 along the tip tangent beyond seg2_tip
+NOZZLE_MARKER_OFFSETS_MM = DEFAULT_MARKER_LAYOUT.nozzle_offsets_mm  # the simulator paints the default layout
 
 
 @dataclass(frozen=True)
@@ -53,20 +62,22 @@ class PlantParams:
     ticks_per_rev: int = 4096
     quantise: bool = True
     slide_offset_mm: float = 0.0
+    curvature_skew: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("radius_scale", "coupling", "slack_mm", "hysteresis_mm", "lag_s", "gravity_rad",
-                     "spool_radius_mm", "slide_offset_mm"):
-            v = getattr(self, name)
-            if not math.isfinite(float(v)):
-                raise InvalidInputError(f"PlantParams.{name} must be finite, got {v!r}")
-        if self.radius_scale <= 0 or self.spool_radius_mm <= 0 or self.ticks_per_rev < 1:
-            raise InvalidInputError("radius_scale, spool_radius_mm and ticks_per_rev must be > 0")
-        if min(self.slack_mm, self.hysteresis_mm, self.lag_s, self.gravity_rad) < 0:
-            raise InvalidInputError("slack_mm, hysteresis_mm, lag_s, gravity_rad must be >= 0")
+        for name in ("radius_scale", "spool_radius_mm"):
+            check(f"PlantParams.{name}", getattr(self, name), gt=0)
+        for name in ("slack_mm", "hysteresis_mm", "lag_s", "gravity_rad"):
+            check(f"PlantParams.{name}", getattr(self, name), ge=0)
+        for name in ("coupling", "slide_offset_mm"):
+            check(f"PlantParams.{name}", getattr(self, name))
+        check("PlantParams.curvature_skew", self.curvature_skew, ge=-0.9, le=0.9)
+        check("PlantParams.ticks_per_rev", self.ticks_per_rev, ge=1, integer=True)
+        object.__setattr__(self, "length_delta_mm", check_each("PlantParams.length_delta_mm", self.length_delta_mm))
 
     @property
     def mm_per_tick(self) -> float:
+        """Cable length per servo encoder tick, mm (spool circumference / ticks per revolution)."""
         return 2.0 * math.pi * self.spool_radius_mm / self.ticks_per_rev
 
 
@@ -75,11 +86,27 @@ def scenario_params(name: str) -> PlantParams:
     if name == "ideal":
         return PlantParams(quantise=False)
     if name == "paper":
-        return PlantParams(radius_scale=1.05, length_delta_mm=(-1.5, 1.0), coupling=0.10, slack_mm=0.10,
-                           hysteresis_mm=0.12, lag_s=0.12, gravity_rad=0.03, slide_offset_mm=0.8)
+        return PlantParams(
+            radius_scale=1.05,
+            length_delta_mm=(-1.5, 1.0),
+            coupling=0.10,
+            slack_mm=0.10,
+            hysteresis_mm=0.12,
+            lag_s=0.12,
+            gravity_rad=0.03,
+            slide_offset_mm=0.8,
+        )
     if name == "harsh":
-        return PlantParams(radius_scale=1.15, length_delta_mm=(-3.0, 2.5), coupling=0.22, slack_mm=0.25,
-                           hysteresis_mm=0.3, lag_s=0.25, gravity_rad=0.07, slide_offset_mm=2.0)
+        return PlantParams(
+            radius_scale=1.15,
+            length_delta_mm=(-3.0, 2.5),
+            coupling=0.22,
+            slack_mm=0.25,
+            hysteresis_mm=0.3,
+            lag_s=0.25,
+            gravity_rad=0.07,
+            slide_offset_mm=2.0,
+        )
     raise InvalidInputError(f"unknown scenario {name!r}; choose one of {SCENARIOS}")
 
 
@@ -100,23 +127,28 @@ class PlantState:
     @cached_property
     def backbone_mm(self) -> np.ndarray:
         """(k, 3) sampled centreline incl. nozzle, for rendering (computed on first use)."""
+        if self.geometry is None:
+            raise InvalidInputError("this plant state carries no geometry to sample the backbone from")
         return backbone_points(self.geometry, self.psi_true, self.h_true_mm)
 
 
 class Plant(Protocol):
+    """What the simulator needs of a plant model (PCC :class:`PcPlant`, the Cosserat rod, ...)."""
+
     geometry: RobotGeometry
 
-    def reset(self, q_mm: np.ndarray | None = None, h_mm: float = 0.0) -> PlantState: ...
-    def step(self, q_cmd_mm: np.ndarray, h_cmd_mm: float, dt_s: float) -> PlantState: ...
+    def reset(self, q_mm: np.ndarray | None = None, h_mm: float = 0.0) -> PlantState:
+        """Put the plant at cable displacements ``q_mm`` (mm) and slide ``h_mm`` (mm); returns its state."""
+        ...
+
+    def step(self, q_cmd_mm: np.ndarray, h_cmd_mm: float, dt_s: float) -> PlantState:
+        """Advance by ``dt_s`` (s) under commanded cable displacements and slide (mm); returns the new state."""
+        ...
+
     @property
-    def state(self) -> PlantState: ...
-
-
-def _u_of(psi: np.ndarray) -> np.ndarray:
-    u = np.empty_like(psi)
-    u[0::2] = psi[0::2] * np.cos(psi[1::2])
-    u[1::2] = psi[0::2] * np.sin(psi[1::2])
-    return u
+    def state(self) -> PlantState:
+        """The current state (cables mm, slide mm, segment tips and markers in the RCM frame, mm)."""
+        ...
 
 
 def _psi_of(u: np.ndarray) -> np.ndarray:
@@ -151,7 +183,10 @@ class PcPlant:
             raise InvalidInputError("the sim plant models the two-segment robot")
         self.geometry = geometry
         self.params = params or PlantParams()
-        lengths = tuple(max(1.0, l + d) for l, d in zip(geometry.segment_lengths_mm, self.params.length_delta_mm))
+        lengths = tuple(
+            max(1.0, length + d)
+            for length, d in zip(geometry.segment_lengths_mm, self.params.length_delta_mm, strict=True)
+        )
         cables = tuple(replace(c, radius_mm=c.radius_mm * self.params.radius_scale) for c in geometry.cables)
         self.true_geometry = geometry.replace(segment_lengths_mm=lengths, cables=cables)
         self._pinv = -np.linalg.pinv(self.true_geometry.actuation_basis())
@@ -163,7 +198,8 @@ class PcPlant:
         if not self.params.quantise:
             return q
         step = self.params.mm_per_tick
-        return np.round(q / step) * step
+        out: np.ndarray = np.round(q / step) * step
+        return out
 
     def _static_u(self, q_eff: np.ndarray) -> np.ndarray:
         u = self._pinv @ q_eff
@@ -178,14 +214,18 @@ class PcPlant:
                 th = psi[2 * k]
                 if th > 1e-9:
                     scale = max(0.0, th - p.gravity_rad * math.sin(min(abs(tilt), math.pi / 2))) / th
-                    u[2 * k: 2 * k + 2] *= scale
-        return u
+                    u[2 * k : 2 * k + 2] *= scale
+        out: np.ndarray = u
+        return out
 
     def _make_state(self) -> PlantState:
         g = self.true_geometry
         psi = _psi_of(self._u)
         h = self._h
-        tips, r = self._fk.pose(self._u, h)  # = forward(g, psi, h) to ~1e-13 mm, without numpy overhead
+        if self.params.curvature_skew:
+            tips, r = self._skewed_pose(psi, h)
+        else:
+            tips, r = self._fk.pose(self._u, h)  # = forward(g, psi, h) to ~1e-13 mm, without numpy overhead
         t = r[:, 2]
         markers = {
             "seg1_tip": tips[0].copy(),
@@ -194,12 +234,42 @@ class PcPlant:
             "tip_marker_2": tips[1] + NOZZLE_MARKER_OFFSETS_MM[1] * t,
         }
         tip_angle_deg = math.degrees(math.atan2(math.hypot(t[0], t[1]), t[2]))
-        return PlantState(t_s=self._t, psi_true=psi, h_true_mm=h, seg_tips_mm=tips, tip_rotation=r,
-                          tip_angle_deg=tip_angle_deg, markers_mm=markers,
-                          q_actual_mm=self._q_servo.copy(), geometry=g)
+        return PlantState(
+            t_s=self._t,
+            psi_true=psi,
+            h_true_mm=h,
+            seg_tips_mm=tips,
+            tip_rotation=r,
+            tip_angle_deg=tip_angle_deg,
+            markers_mm=markers,
+            q_actual_mm=self._q_servo.copy(),
+            geometry=g,
+        )
+
+    def _skewed_pose(self, psi: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Segment tips and tip rotation when each segment is two unequal arcs (item 9); scalar
+        maths (this runs in every identification fit's inner loop)."""
+        a = self.params.curvature_skew
+        seg, rot = TwoSegmentFK._segment, TwoSegmentFK._rotation
+        p = [0.0, 0.0, self.true_geometry.rcm_to_base_mm + h]
+        r = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        tips = []
+        for k, length in enumerate(self.true_geometry.segment_lengths_mm):
+            th, ph = float(psi[2 * k]), float(psi[2 * k + 1])
+            c, s_ = math.cos(ph), math.sin(ph)
+            for frac in (0.5 * (1.0 + a), 0.5 * (1.0 - a)):
+                cp, sp, ct, st, rad, ax = seg(th * frac * c, th * frac * s_, 0.5 * length)
+                loc = (rad * cp, rad * sp, ax)
+                p = [p[i] + r[i][0] * loc[0] + r[i][1] * loc[1] + r[i][2] * loc[2] for i in range(3)]
+                r00, r01, r02, r11, r12, r20, r21, r22 = rot(cp, sp, ct, st)
+                m = ((r00, r01, r02), (r01, r11, r12), (r20, r21, r22))
+                r = [[sum(r[i][q] * m[q][j] for q in range(3)) for j in range(3)] for i in range(3)]
+            tips.append(p)
+        return np.array(tips), np.array(r)
 
     # ---- public -------------------------------------------------------------------------
     def reset(self, q_mm: np.ndarray | None = None, h_mm: float = 0.0) -> PlantState:
+        """Put the plant at cable displacements ``q_mm`` (mm, default all zero) and slide ``h_mm`` (mm), at rest."""
         n = self.geometry.n_cables
         q = np.zeros(n) if q_mm is None else np.asarray(q_mm, float).copy()
         self._t = 0.0
@@ -207,12 +277,14 @@ class PcPlant:
         self._q_play = self._q_servo.copy()
         self._u = self._static_u(self._eff(self._q_play))
         self._h = float(h_mm) + self.params.slide_offset_mm
-        self._state = self._make_state()
-        return self._state
+        state = self._make_state()
+        self._state: PlantState | None = state
+        return state
 
     def _eff(self, q_play: np.ndarray) -> np.ndarray:
         s = self.params.slack_mm
-        return np.sign(q_play) * np.maximum(np.abs(q_play) - s, 0.0)
+        out: np.ndarray = np.sign(q_play) * np.maximum(np.abs(q_play) - s, 0.0)
+        return out
 
     def step(self, q_cmd_mm: np.ndarray, h_cmd_mm: float, dt_s: float) -> PlantState:
         """Advance by dt_s holding the servo goal q_cmd_mm and the slide at h_cmd_mm."""
@@ -221,7 +293,13 @@ class PcPlant:
             raise InvalidInputError("plant input must be finite with one value per cable")
         if not (dt_s >= 0 and math.isfinite(dt_s)):
             raise InvalidInputError(f"dt_s must be >= 0, got {dt_s}")
-        self._q_servo = self._quantise(q)
+        self.advance(q, h_cmd_mm, dt_s)
+        return self.state
+
+    def advance(self, q_cmd_mm: np.ndarray, h_cmd_mm: float, dt_s: float) -> None:
+        """``step`` without input checks and without building the state (it is built on first
+        access of ``state``): the identification fit's inner loop."""
+        self._q_servo = self._quantise(q_cmd_mm)
         w = 0.5 * self.params.hysteresis_mm
         self._q_play = np.clip(self._q_play, self._q_servo - w, self._q_servo + w)
         target = self._static_u(self._eff(self._q_play))
@@ -232,9 +310,12 @@ class PcPlant:
             self._u = target
         self._h = float(h_cmd_mm) + self.params.slide_offset_mm
         self._t += dt_s
-        self._state = self._make_state()
-        return self._state
+        self._state = None
 
     @property
     def state(self) -> PlantState:
-        return self._state
+        """The current state (cables mm, slide mm, segment tips and markers in the RCM frame, mm)."""
+        state = self._state
+        if state is None:
+            state = self._state = self._make_state()
+        return state

@@ -13,33 +13,27 @@ Colours (OpenCV HSV, H in 0..180): seg1_tip green H 50-80, seg2_tip magenta H 14
 markers blue H 103-127 (two blobs: tip_marker_1 is the one nearer seg2_tip, the proximal one).
 Θ = angle between marker_1 -> marker_2 and +z (Section IV-A): :func:`tip_angle_from_markers_deg`.
 """
+
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .errors import InvalidInputError
+from .markers import DEFAULT_MARKER_LAYOUT, MarkerSpec
 from .types import Frame, Intrinsics, Measurement
 
+# a colour's mask cropped to its pixels: (x, y) offset in the image (px) and the mask
+_Box = tuple[int, int, np.ndarray]
+# connected components of one box: (x, y, labels view, stats, centroids, component ids)
+_Labelled = tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+# one bead: centroid (u, v) px, centre (mm, camera or RCM frame), apparent radius px
+_Blob = tuple[np.ndarray, np.ndarray, float]
 
-@dataclass(frozen=True)
-class MarkerSpec:
-    rgb: tuple[int, int, int]  # nominal colour (the simulator paints with it)
-    hsv_lo: tuple[int, int, int]
-    hsv_hi: tuple[int, int, int]
-    radius_mm: float
-    group: str  # markers sharing a colour share a group
-
-
-DEFAULT_MARKER_SPECS: dict[str, MarkerSpec] = {
-    "seg1_tip": MarkerSpec((30, 190, 60), (50, 110, 50), (80, 255, 255), 5.5, "green"),
-    "seg2_tip": MarkerSpec((200, 40, 190), (140, 110, 50), (165, 255, 255), 5.5, "magenta"),
-    "tip_marker_1": MarkerSpec((30, 60, 210), (103, 110, 50), (127, 255, 255), 3.5, "blue"),
-    "tip_marker_2": MarkerSpec((30, 60, 210), (103, 110, 50), (127, 255, 255), 3.5, "blue"),
-}
+# the layout lives in the robot config (core/markers.py); these names stay for the callers
+DEFAULT_MARKER_SPECS: dict[str, MarkerSpec] = DEFAULT_MARKER_LAYOUT.spec_dict()
 
 
 def tip_angle_from_markers_deg(p1_mm: np.ndarray, p2_mm: np.ndarray) -> float:
@@ -56,7 +50,7 @@ def _median(x: np.ndarray) -> float:
     return float(0.5 * (p[k - 1] + p[k])) if n % 2 == 0 else float(p[k])
 
 
-def _colour_box(hsv: np.ndarray, spec: MarkerSpec, x0: int, y0: int):
+def _colour_box(hsv: np.ndarray, spec: MarkerSpec, x0: int, y0: int) -> _Box | None:
     """Threshold one colour in an HSV region at image offset (x0, y0) and crop the mask to the
     bounding box of its pixels -> (x, y, mask) in image pixels, or None if the colour is absent."""
     if hsv.size == 0:
@@ -65,10 +59,10 @@ def _colour_box(hsv: np.ndarray, spec: MarkerSpec, x0: int, y0: int):
     mx, my, mw, mh = cv2.boundingRect(mask)
     if mw == 0 or mh == 0:
         return None
-    return x0 + mx, y0 + my, mask[my:my + mh, mx:mx + mw]
+    return x0 + mx, y0 + my, mask[my : my + mh, mx : mx + mw]
 
 
-def _label_boxes(boxes: list):
+def _label_boxes(boxes: list[_Box | None]) -> list[_Labelled | None]:
     """Connected components (8-connectivity) of several mask boxes in one pass: they are stacked
     on one canvas with a zero row between them, so no component crosses from one box to another.
     Per box -> (x, y, labels view, stats, centroids, ids), or None: the box's components are
@@ -81,12 +75,13 @@ def _label_boxes(boxes: list):
     canvas = np.zeros((height, width), np.uint8)
     tops, row = [], 0
     for _, _, m in present:
-        canvas[row:row + m.shape[0], :m.shape[1]] = m
+        canvas[row : row + m.shape[0], : m.shape[1]] = m
         tops.append(row)
         row += m.shape[0] + 1
     _, labels, stats, cents = cv2.connectedComponentsWithStats(canvas, connectivity=8)
     slot = np.searchsorted(np.array(tops), stats[1:, cv2.CC_STAT_TOP], side="right") - 1
-    out, j = [], 0
+    out: list[_Labelled | None] = []
+    j = 0
     for b in boxes:
         if b is None:
             out.append(None)
@@ -97,7 +92,7 @@ def _label_boxes(boxes: list):
         st, ce = stats[ids], cents[ids]
         st[:, cv2.CC_STAT_TOP] -= top
         ce[:, 1] -= top
-        out.append((x, y, labels[top:top + m.shape[0], :m.shape[1]], st, ce, ids))
+        out.append((x, y, labels[top : top + m.shape[0], : m.shape[1]], st, ce, ids))
         j += 1
     return out
 
@@ -114,10 +109,18 @@ def _check_h(h: np.ndarray) -> np.ndarray:
 class MarkerTracker:
     """Stateful only in its ROI memory (previous pixel position per marker); otherwise pure."""
 
-    def __init__(self, camera_to_rcm: np.ndarray, *, intrinsics: Intrinsics | None = None,
-                 specs: dict[str, MarkerSpec] | None = None, roi_margin_px: int = 36, min_area_px: int = 6,
-                 min_depth_px: int = 5, depth_range_mm: tuple[float, float] = (100.0, 1500.0),
-                 min_fill: float = 0.6):
+    def __init__(
+        self,
+        camera_to_rcm: np.ndarray,
+        *,
+        intrinsics: Intrinsics | None = None,
+        specs: dict[str, MarkerSpec] | None = None,
+        roi_margin_px: int = 36,
+        min_area_px: int = 6,
+        min_depth_px: int = 5,
+        depth_range_mm: tuple[float, float] = (100.0, 1500.0),
+        min_fill: float = 0.6,
+    ):
         self.camera_to_rcm = _check_h(camera_to_rcm)
         self.intrinsics = intrinsics
         self.specs = dict(specs or DEFAULT_MARKER_SPECS)
@@ -136,41 +139,69 @@ class MarkerTracker:
         self.max_roi_misses = 3
 
     def reset(self) -> None:
+        """Forget the previous frame's regions of interest: the next frame is searched in full."""
         self._misses.clear()
         self._prev_uv.clear()
         self._prev_r_px.clear()
 
     # ---- helpers ------------------------------------------------------------------------
     def _roi(self, names: list[str], w: int, h: int) -> tuple[int, int, int, int]:
-        if not all(n in self._prev_uv for n in names):
+        prev = self._prev_uv
+        if not all(n in prev for n in names):
             return 0, 0, w, h
-        uv = np.array([self._prev_uv[n] for n in names])
+        us = [float(prev[n][0]) for n in names]
+        vs = [float(prev[n][1]) for n in names]
         m = self.roi_margin_px + max(self._prev_r_px.get(n, 10.0) for n in names) * 2
-        x0, y0 = np.floor(uv.min(axis=0) - m).astype(int)
-        x1, y1 = np.ceil(uv.max(axis=0) + m).astype(int)
+        x0, y0 = math.floor(min(us) - m), math.floor(min(vs) - m)
+        x1, y1 = math.ceil(max(us) + m), math.ceil(max(vs) + m)
         return max(0, x0), max(0, y0), min(w, x1), min(h, y1)
 
-    def _centre(self, depth_roi: np.ndarray, labels: np.ndarray, idx: int, stat: np.ndarray, uv: np.ndarray,
-                x0: int, y0: int, spec: MarkerSpec, k: Intrinsics) -> np.ndarray | None:
-        bx, by, bw, bh = stat[:4]
-        sub_z = depth_roi[by:by + bh, bx:bx + bw]
+    def _centre(
+        self,
+        depth_roi: np.ndarray,
+        labels: np.ndarray,
+        idx: int,
+        stat: np.ndarray,
+        uv: np.ndarray,
+        x0: int,
+        y0: int,
+        spec: MarkerSpec,
+        k: Intrinsics,
+    ) -> np.ndarray | None:
+        bx, by, bw, bh = stat  # plain ints (the caller passes the stats row as a list)
+        sub_z = depth_roi[by : by + bh, bx : bx + bw]
         lo, hi = self.depth_range_mm
         # blob pixels with a valid depth (the comparisons are False for NaN, so no isfinite)
-        vv, uu = np.nonzero((labels[by:by + bh, bx:bx + bw] == idx) & (sub_z > lo) & (sub_z < hi))
+        valid = labels[by : by + bh, bx : bx + bw] == idx
+        valid &= sub_z > lo
+        valid &= sub_z < hi
+        vv, uu = np.nonzero(valid)
         if vv.size < self.min_depth_px:
             return None
         z = sub_z[vv, uu].astype(float)
-        d0 = _median(z) + 0.7 * spec.radius_mm
-        r_px = k.fx * spec.radius_mm / d0
-        du = uu - (uv[0] - bx - x0)
-        dv = vv - (uv[1] - by - y0)
-        s2 = np.minimum((du * du + dv * dv) * (1.0 / (r_px * r_px)), 1.0)
-        d = _median(z + spec.radius_mm * np.sqrt(1.0 - s2))
-        p = np.array([d * (uv[0] - k.cx) / k.fx, d * (uv[1] - k.cy) / k.fy, d])
-        return p if np.all(np.isfinite(p)) else None  # never hand on a non-finite point
+        r = spec.radius_mm
+        d0 = _median(z) + 0.7 * r
+        r_px = k.fx * r / d0
+        u, v = float(uv[0]), float(uv[1])
+        du = uu - (u - bx - x0)
+        dv = vv - (v - by - y0)
+        s2 = du * du
+        s2 += dv * dv
+        s2 *= 1.0 / (r_px * r_px)
+        np.minimum(s2, 1.0, out=s2)
+        np.subtract(1.0, s2, out=s2)
+        np.sqrt(s2, out=s2)
+        s2 *= r
+        s2 += z
+        d = _median(s2)
+        px, py = d * (u - k.cx) / k.fx, d * (v - k.cy) / k.fy
+        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(d)):
+            return None  # never hand on a non-finite point
+        return np.array([px, py, d])
 
     # ---- public -------------------------------------------------------------------------
     def track(self, frame: Frame) -> Measurement:
+        """Find the markers in one RGB-D frame; positions in the RCM frame (mm), per-marker validity."""
         k = self.intrinsics or frame.intrinsics
         rgb, depth = frame.color_rgb, frame.depth_mm
         if rgb is None or rgb.ndim != 3 or depth is None or not (k.fx > 0 and k.fy > 0):
@@ -188,9 +219,9 @@ class MarkerTracker:
 
         groups = sorted(self._groups.items(), key=lambda g: len(g[1]))
         rois = {g: self._roi(names, w_img, h_img) for g, names in groups}
-        boxes = np.array(list(rois.values()))
-        ux0, uy0 = boxes[:, :2].min(axis=0)
-        ux1, uy1 = boxes[:, 2:].max(axis=0)
+        rv = list(rois.values())
+        ux0, uy0 = min(b[0] for b in rv), min(b[1] for b in rv)
+        ux1, uy1 = max(b[2] for b in rv), max(b[3] for b in rv)
         hsv_union = cv2.cvtColor(rgb[uy0:uy1, ux0:ux1], cv2.COLOR_RGB2HSV)  # one conversion per frame
         if (ux1 - ux0) * (uy1 - uy0) >= w_img * h_img:
             full_hsv.append(hsv_union)
@@ -200,11 +231,11 @@ class MarkerTracker:
         for group, names in groups:
             x0, y0, x1, y1 = rois[group]
             full = (x1 - x0) * (y1 - y0) >= w_img * h_img
-            hsv = hsv_full() if full else hsv_union[y0 - uy0:y1 - uy0, x0 - ux0:x1 - ux0]
+            hsv = hsv_full() if full else hsv_union[y0 - uy0 : y1 - uy0, x0 - ux0 : x1 - ux0]
             boxes.append(_colour_box(hsv, self.specs[names[0]], x0, y0))
             fulls.append(full)
         labelled = _label_boxes(boxes)
-        for (group, names), lab, full in zip(groups, labelled, fulls):
+        for (_group, names), lab, full in zip(groups, labelled, fulls, strict=True):
             spec = self.specs[names[0]]
             found, blobs = self._blobs(lab, depth, spec, len(names), k)
             lost = blobs < len(names) or any(self._misses.get(n, 0) >= self.max_roi_misses for n in names)
@@ -229,25 +260,28 @@ class MarkerTracker:
                         self._prev_uv.pop(n, None)
         return Measurement(t_s=frame.t_s, points_mm=points, pixel_uv=pixels)
 
-    def _blobs(self, lab, depth: np.ndarray, spec: MarkerSpec, count: int, k: Intrinsics):
+    def _blobs(
+        self, lab: _Labelled | None, depth: np.ndarray, spec: MarkerSpec, count: int, k: Intrinsics
+    ) -> tuple[list[_Blob], int]:
         """The ``count`` largest whole beads of one labelled box -> ([(uv, p_cam, r_px)], blob count)."""
         if lab is None:
             return [], 0
         x0, y0, labels, stats, cents, ids = lab
-        areas = stats[:, cv2.CC_STAT_AREA]
-        blobs = int(np.sum(areas >= self.min_area_px))
+        areas = stats[:, cv2.CC_STAT_AREA].tolist()
+        blobs = sum(a >= self.min_area_px for a in areas)
         if blobs == 0:
             return [], 0
-        droi = depth[y0:y0 + labels.shape[0], x0:x0 + labels.shape[1]]
-        out = []
-        for j in np.argsort(-areas, kind="stable")[:count]:
+        droi = depth[y0 : y0 + labels.shape[0], x0 : x0 + labels.shape[1]]
+        out: list[_Blob] = []
+        # the largest first; equal areas in label order (a stable sort, as np.argsort(kind="stable"))
+        for j in sorted(range(len(areas)), key=lambda i: -areas[i])[:count]:
             if areas[j] < self.min_area_px:
                 continue
             uv = cents[j] + (x0, y0)
-            pc = self._centre(droi, labels, ids[j], stats[j], uv, x0, y0, spec, k)
+            pc = self._centre(droi, labels, int(ids[j]), stats[j, :4].tolist(), uv, x0, y0, spec, k)
             if pc is None:
                 continue
-            r_px = k.fx * spec.radius_mm / pc[2]
+            r_px = k.fx * spec.radius_mm / float(pc[2])
             # a partly hidden bead has a shifted centroid: better no measurement than a biased one
             if areas[j] < self.min_fill * math.pi * r_px * r_px:
                 self.partial_rejects += 1
@@ -255,7 +289,7 @@ class MarkerTracker:
             out.append((uv, pc, r_px))
         return out, blobs
 
-    def _assign_pair(self, names, cand, points):
+    def _assign_pair(self, names: list[str], cand: list[_Blob], points: dict[str, np.ndarray]) -> dict[str, _Blob]:
         """Two same-colour blobs: the proximal one (names[0]) is nearer seg2_tip (else smaller z)."""
         if len(cand) < 2:
             if len(cand) == 1 and all(n in self._prev_uv for n in names):

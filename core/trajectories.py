@@ -7,20 +7,28 @@ sizes follow the first author's later public code for this robot where it gives 
 heart and the "polytechnic" pen path are designed here at a similar size. Every shape fits the
 default verticalised reachable disk (radius 63.7 mm on z = 170 mm) unscaled.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .config import RobotGeometry
 from .errors import InvalidInputError
 
 TRAJECTORY_NAMES: tuple[str, ...] = ("oval", "square", "eight", "heart", "polytechnic", "star", "spiral")
 PAPER_DURATIONS_S: dict[str, float] = {
-    "oval": 20.0, "square": 16.0, "eight": 20.0, "heart": 20.0, "polytechnic": 60.0,
-    "star": 22.45, "spiral": 30.0,
+    "oval": 20.0,
+    "square": 16.0,
+    "eight": 20.0,
+    "heart": 20.0,
+    "polytechnic": 60.0,
+    "star": 22.45,
+    "spiral": 30.0,
 }
 _DENSE = 20001
 
@@ -36,10 +44,12 @@ class Trajectory:
 
     @property
     def duration_s(self) -> float:
+        """Time of the last waypoint, s."""
         return float(self.t_s[-1])
 
     @property
     def length_mm(self) -> float:
+        """Path length along the waypoints, mm."""
         return float(np.sum(np.linalg.norm(np.diff(self.points_mm, axis=0), axis=1)))
 
     @property
@@ -51,34 +61,37 @@ class Trajectory:
 
 
 # ---- shapes (x, y in mm around the axis; z offset in mm, + toward the surface) -----------
-def _oval(t):
+_XYZ = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _oval(t: np.ndarray) -> _XYZ:
     return 35 * np.cos(t), 40 * np.sin(t), 0 * t
 
 
-def _square(t):  # a diamond |x| + |y| = 20
+def _square(t: np.ndarray) -> _XYZ:  # a diamond |x| + |y| = 20
     return 20 * np.sign(np.cos(t)) * np.cos(t) ** 2, 20 * np.sign(np.sin(t)) * np.sin(t) ** 2, 0 * t
 
 
-def _eight(t):
+def _eight(t: np.ndarray) -> _XYZ:
     s = np.sign(np.cos(t))
     return 41 * s * np.sin(t) * np.cos(t) ** 2, 41 * s * np.cos(t) ** 2, 0 * t
 
 
-def _heart(t):
+def _heart(t: np.ndarray) -> _XYZ:
     x = 16 * np.sin(t) ** 3
     y = 13 * np.cos(t) - 5 * np.cos(2 * t) - 2 * np.cos(3 * t) - np.cos(4 * t)
     return 2.2 * x, 2.2 * (y + 2.5), 0 * t
 
 
-def _star(t):  # seven-point star as a hypotrochoid, t in [0, 10 pi]
+def _star(t: np.ndarray) -> _XYZ:  # seven-point star as a hypotrochoid, t in [0, 10 pi]
     return 6 * (2 * np.cos(t) + 6 * np.cos(2 * t / 5)), 6 * (2 * np.sin(t) - 6 * np.sin(2 * t / 5)), 0 * t
 
 
-def _spiral(t):  # helical oval rising 1 mm/rad (toward the RCM, -z) over three turns
+def _spiral(t: np.ndarray) -> _XYZ:  # helical oval rising 1 mm/rad (toward the RCM, -z) over three turns
     return 30 * np.cos(t - 2), 35 * np.sin(t), -1.0 * t
 
 
-_PARAM = {
+_PARAM: dict[str, tuple[Callable[[np.ndarray], _XYZ], float, float]] = {
     "oval": (_oval, 0.0, 2 * math.pi),
     "square": (_square, 0.0, 2 * math.pi),
     "eight": (_eight, 0.0, 2 * math.pi),
@@ -105,14 +118,15 @@ _LETTERS = {
 
 def pen_path(word: str, *, letter_mm: float = 10.0, advance: float = 0.85) -> np.ndarray:
     """One continuous polyline (k, 2) mm writing ``word`` centred on the origin."""
-    pts = []
+    pts: list[tuple[float, float]] = []
     for i, ch in enumerate(word.lower()):
         if ch not in _LETTERS:
             raise InvalidInputError(f"no stroke for {ch!r}; available letters: {''.join(sorted(_LETTERS))}")
         pts.extend((x + i * advance, y) for x, y in _LETTERS[ch])
     p = np.array(pts, dtype=float) * letter_mm
     p -= (p.max(axis=0) + p.min(axis=0)) / 2
-    return p
+    out: np.ndarray = p
+    return out
 
 
 def _dense_shape(name: str) -> np.ndarray:
@@ -148,8 +162,9 @@ def resample_constant_speed(points_mm: np.ndarray, *, duration_s: float, rate_hz
     return np.column_stack([np.interp(target, s[keep], p[keep, i]) for i in range(3)])
 
 
-def make_trajectory(name: str, geometry: RobotGeometry, *, duration_s: float | None = None,
-                    rate_hz: float = 20.0) -> Trajectory:
+def make_trajectory(
+    name: str, geometry: RobotGeometry, *, duration_s: float | None = None, rate_hz: float = 20.0
+) -> Trajectory:
     """A named trajectory of the paper on the geometry's work plane."""
     if name not in TRAJECTORY_NAMES:
         raise InvalidInputError(f"unknown trajectory {name!r}; choose one of {list(TRAJECTORY_NAMES)}")
@@ -160,7 +175,9 @@ def make_trajectory(name: str, geometry: RobotGeometry, *, duration_s: float | N
     return Trajectory(name=name, t_s=np.arange(len(pts)) / rate_hz, points_mm=pts, rate_hz=rate_hz)
 
 
-def trajectory_from_points(points_mm, *, duration_s: float, rate_hz: float = 20.0, name: str = "custom") -> Trajectory:
+def trajectory_from_points(
+    points_mm: ArrayLike, *, duration_s: float, rate_hz: float = 20.0, name: str = "custom"
+) -> Trajectory:
     """A custom path (k, 3) in the RCM frame (mm) or (k, 2) on the work plane, resampled."""
     p = np.asarray(points_mm, dtype=float)
     if p.ndim == 2 and p.shape[1] == 2:
@@ -169,8 +186,9 @@ def trajectory_from_points(points_mm, *, duration_s: float, rate_hz: float = 20.
     return Trajectory(name=name, t_s=np.arange(len(pts)) / rate_hz, points_mm=pts, rate_hz=rate_hz)
 
 
-def trajectory_from_csv(text: str, *, duration_s: float, rate_hz: float = 20.0, z_mm: float | None = None,
-                        name: str = "csv") -> Trajectory:
+def trajectory_from_csv(
+    text: str, *, duration_s: float, rate_hz: float = 20.0, z_mm: float | None = None, name: str = "csv"
+) -> Trajectory:
     """CSV text with columns x,y[,z] in mm (a header line is allowed). Without z, ``z_mm`` is used."""
     rows = []
     for n, line in enumerate(text.strip().splitlines(), start=1):

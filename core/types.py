@@ -3,11 +3,20 @@
 camera -> Frame -> tracker -> Measurement -> estimator -> TipState -> controller -> Command
 All positions in the RCM frame, mm; angles rad unless the name says deg; times s.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+"""A float64 array; shapes and units are in each name or docstring."""
+BoolArray = npt.NDArray[np.bool_]
+"""A boolean mask array."""
+IntArray = npt.NDArray[np.int_]
+"""An integer array (ticks, indices, labels)."""
 
 MARKERS: tuple[str, ...] = ("seg1_tip", "seg2_tip", "tip_marker_1", "tip_marker_2")
 """Tracked points: segment-tip points of interest and the two blue tip markers (Section IV-A).
@@ -26,10 +35,14 @@ class Intrinsics:
     cy: float
 
     def matrix(self) -> np.ndarray:
+        """The 3x3 pinhole camera matrix K, pixels."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
 D435_640x480 = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=320.0, cy=240.0)
+# the D435's 16:9 colour mode: the same vertical field and square pixels, wider
+D435_848x480 = Intrinsics(width=848, height=480, fx=615.0, fy=615.0, cx=424.0, cy=240.0)
+D435_PROFILES: dict[tuple[int, int], Intrinsics] = {(640, 480): D435_640x480, (848, 480): D435_848x480}
 
 
 @dataclass(frozen=True)
@@ -52,6 +65,7 @@ class Measurement:
     pixel_uv: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (2,) sub-pixel centroid
 
     def seen(self, name: str) -> bool:
+        """Whether marker ``name`` was found in this frame."""
         return name in self.points_mm
 
 
@@ -69,10 +83,13 @@ class TipState:
 
     @property
     def tip_mm(self) -> np.ndarray:
-        return self.seg_tips_mm[-1]
+        """Distal tip position (3,) mm, RCM frame."""
+        tip: np.ndarray = self.seg_tips_mm[-1]
+        return tip
 
     @property
     def max_age_s(self) -> float:
+        """Age of the stalest marker, s (inf when none has been seen)."""
         return max(self.marker_age_s.values()) if self.marker_age_s else float("inf")
 
 

@@ -5,12 +5,14 @@ older than the config's ``frame_timeout_s`` are the caller's staleness problem (
 ``t_s``); a grabber that cannot get frames for that long records a ``CommunicationError``
 in ``error``, and one that died raises it from ``latest()``. SDKs are imported in ``open()``.
 """
+
 from __future__ import annotations
 
 import logging
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -37,14 +39,14 @@ class _Grabber:
         self.stats = {"frames": 0, "timeouts": 0, "partial": 0}
         self._last_ok_s = 0.0
 
-    def _start(self, target) -> None:
+    def _start(self, target: Callable[[], None]) -> None:
         self._stop.clear()
         self._fatal = self.error = None
         self._last_ok_s = self._clock()
         self._thread = threading.Thread(target=self._guarded, args=(target,), name=self._name, daemon=True)
         self._thread.start()
 
-    def _guarded(self, target) -> None:
+    def _guarded(self, target: Callable[[], None]) -> None:
         try:
             target()
         except Exception as exc:  # the device died: keep it for latest()
@@ -64,6 +66,7 @@ class _Grabber:
             self.error = CommunicationError(f"{self._name}: no frame for > {self._timeout_s} s ({what})")
 
     def latest(self) -> Frame | None:
+        """Newest frame (None before the first); raises the error that stopped the grabber."""
         if self._fatal is not None:
             raise self._fatal
         with self._lock:
@@ -79,11 +82,12 @@ class _Grabber:
 class _PipelineSource:
     """The real device through ``rs.pipeline`` (not exercised without hardware)."""
 
-    def __init__(self, rs, config: RealSenseConfig) -> None:
+    def __init__(self, rs: Any, config: RealSenseConfig) -> None:
         self._rs, self._cfg = rs, config
         self.depth_scale = 0.001
 
     def start(self) -> None:
+        """Start colour and depth streams at the configured size and rate; sets ``depth_scale``."""
         rs, c = self._rs, self._cfg
         found = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
         if not found or (c.serial and c.serial not in found):  # fail fast: pipeline.start() waits ~15 s
@@ -97,11 +101,27 @@ class _PipelineSource:
         profile = self._pipe.start(rc)
         self.depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
 
-    def wait_for_frames(self, timeout_ms: int):
+    def wait_for_frames(self, timeout_ms: int) -> Any:
+        """The next ``rs.composite_frame`` (raises RuntimeError after ``timeout_ms``)."""
         return self._pipe.wait_for_frames(timeout_ms)
 
     def stop(self) -> None:
+        """Stop the pipeline."""
         self._pipe.stop()
+
+
+def capture_age_s(rs: Any, frame: Any, *, now_s: float | None = None, max_age_s: float = 0.5) -> float:
+    """How long ago the sensor captured ``frame``, from its timestamp when that is on the host's
+    clock (system or global time domain, ms since the epoch); 0 for the camera's own clock or an
+    implausible stamp (then the arrival time stands in for the capture time)."""
+    try:
+        domain, ts_ms = frame.get_frame_timestamp_domain(), float(frame.get_timestamp())
+    except (AttributeError, RuntimeError, TypeError, ValueError):
+        return 0.0
+    if domain not in (rs.timestamp_domain.system_time, rs.timestamp_domain.global_time):
+        return 0.0
+    age = (time.time() if now_s is None else now_s) - ts_ms / 1e3
+    return age if 0.0 <= age <= max_age_s else 0.0
 
 
 class RealSenseCamera(_Grabber):
@@ -110,16 +130,22 @@ class RealSenseCamera(_Grabber):
     ``source_factory(rs)`` replaces the device (tests: ``emulators.realsense.SoftwareRealSense``).
     """
 
-    def __init__(self, config: RealSenseConfig, *, clock: Callable[[], float] = time.monotonic,
-                 source_factory: Callable | None = None) -> None:
+    def __init__(
+        self,
+        config: RealSenseConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        source_factory: Callable[[Any], Any] | None = None,
+    ) -> None:
         super().__init__("realsense", config.frame_timeout_s, clock)
         self.config = config
         self.intrinsics = Intrinsics(config.width_px, config.height_px, 0.0, 0.0, 0.0, 0.0)
         self._factory = source_factory
-        self._source = None
+        self._source: Any = None  # _PipelineSource, or what source_factory made (tests), while open
         self._seq = 0
 
     def open(self) -> None:
+        """Start the device (or the factory's source) and the grabber thread; typed errors."""
         if self._source is not None:
             return
         try:
@@ -159,9 +185,11 @@ class RealSenseCamera(_Grabber):
             intr = Intrinsics(i.width, i.height, float(i.fx), float(i.fy), float(i.ppx), float(i.ppy))
             self.intrinsics = intr
             self._seq += 1
-            self._publish(Frame(t_s=self._clock(), seq=self._seq, color_rgb=color, depth_mm=depth_mm, intrinsics=intr))
+            t_s = self._clock() - capture_age_s(self._rs, color_f)  # the capture time, not the arrival
+            self._publish(Frame(t_s=t_s, seq=self._seq, color_rgb=color, depth_mm=depth_mm, intrinsics=intr))
 
     def close(self) -> None:
+        """Stop the grabber and the device (idempotent)."""
         source, self._source = self._source, None
         self._join()
         if source is not None:
@@ -178,7 +206,7 @@ class OpenCVCamera(_Grabber):
         super().__init__("opencv-camera", config.frame_timeout_s, clock)
         self.config = config
         self.intrinsics = self._intrinsics(config.width_px, config.height_px)
-        self._cap = None
+        self._cap: Any = None  # cv2.VideoCapture while open
         self._seq = 0
 
     def _intrinsics(self, w: int, h: int) -> Intrinsics:
@@ -186,9 +214,11 @@ class OpenCVCamera(_Grabber):
         return Intrinsics(w, h, c.fx_px or float(w), c.fy_px or float(w), c.cx_px or w / 2.0, c.cy_px or h / 2.0)
 
     def open(self) -> None:
+        """Open ``config.device`` (index or path/URL) and start the grabber; typed errors."""
         if self._cap is not None:
             return
         import cv2  # lazy
+
         self._cv2 = cv2
         dev = self.config.device
         cap = cv2.VideoCapture(int(dev) if dev.isdigit() else dev)
@@ -215,12 +245,14 @@ class OpenCVCamera(_Grabber):
             if (w, h) != (self.intrinsics.width, self.intrinsics.height):
                 self.intrinsics = self._intrinsics(w, h)
             self._seq += 1
-            self._publish(Frame(t_s=self._clock(), seq=self._seq, color_rgb=rgb, depth_mm=None,
-                                intrinsics=self.intrinsics))
+            self._publish(
+                Frame(t_s=self._clock(), seq=self._seq, color_rgb=rgb, depth_mm=None, intrinsics=self.intrinsics)
+            )
             next_t += period  # pace file sources; live cameras block in read() anyway
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
     def close(self) -> None:
+        """Stop the grabber and release the capture (idempotent)."""
         self._join()
         cap, self._cap = self._cap, None
         if cap is not None:

@@ -1,10 +1,16 @@
 """XM430-W350 control table, Protocol 2.0 result codes and typed servo errors."""
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from enum import IntEnum, IntFlag
+from typing import TYPE_CHECKING
 
 from vertip.core.errors import CommunicationError, DeviceError
+
+if TYPE_CHECKING:
+    from vertip.drivers.dynamixel import RawReading
 
 MODEL_XM430_W350 = 1020
 TICKS_PER_REV = 4096
@@ -53,14 +59,36 @@ class Reg(IntEnum):
 
 
 SIZE: dict[Reg, int] = {
-    Reg.MODEL_NUMBER: 2, Reg.FIRMWARE_VERSION: 1, Reg.ID: 1, Reg.BAUD_RATE: 1,
-    Reg.RETURN_DELAY_TIME: 1, Reg.DRIVE_MODE: 1, Reg.OPERATING_MODE: 1, Reg.HOMING_OFFSET: 4,
-    Reg.TEMPERATURE_LIMIT: 1, Reg.CURRENT_LIMIT: 2, Reg.SHUTDOWN: 1, Reg.TORQUE_ENABLE: 1,
-    Reg.LED: 1, Reg.STATUS_RETURN_LEVEL: 1, Reg.HARDWARE_ERROR_STATUS: 1, Reg.POSITION_D_GAIN: 2,
-    Reg.POSITION_I_GAIN: 2, Reg.POSITION_P_GAIN: 2, Reg.BUS_WATCHDOG: 1, Reg.GOAL_CURRENT: 2,
-    Reg.PROFILE_ACCELERATION: 4, Reg.PROFILE_VELOCITY: 4, Reg.GOAL_POSITION: 4, Reg.MOVING: 1,
-    Reg.PRESENT_CURRENT: 2, Reg.PRESENT_VELOCITY: 4, Reg.PRESENT_POSITION: 4,
-    Reg.VELOCITY_TRAJECTORY: 4, Reg.POSITION_TRAJECTORY: 4, Reg.PRESENT_INPUT_VOLTAGE: 2,
+    Reg.MODEL_NUMBER: 2,
+    Reg.FIRMWARE_VERSION: 1,
+    Reg.ID: 1,
+    Reg.BAUD_RATE: 1,
+    Reg.RETURN_DELAY_TIME: 1,
+    Reg.DRIVE_MODE: 1,
+    Reg.OPERATING_MODE: 1,
+    Reg.HOMING_OFFSET: 4,
+    Reg.TEMPERATURE_LIMIT: 1,
+    Reg.CURRENT_LIMIT: 2,
+    Reg.SHUTDOWN: 1,
+    Reg.TORQUE_ENABLE: 1,
+    Reg.LED: 1,
+    Reg.STATUS_RETURN_LEVEL: 1,
+    Reg.HARDWARE_ERROR_STATUS: 1,
+    Reg.POSITION_D_GAIN: 2,
+    Reg.POSITION_I_GAIN: 2,
+    Reg.POSITION_P_GAIN: 2,
+    Reg.BUS_WATCHDOG: 1,
+    Reg.GOAL_CURRENT: 2,
+    Reg.PROFILE_ACCELERATION: 4,
+    Reg.PROFILE_VELOCITY: 4,
+    Reg.GOAL_POSITION: 4,
+    Reg.MOVING: 1,
+    Reg.PRESENT_CURRENT: 2,
+    Reg.PRESENT_VELOCITY: 4,
+    Reg.PRESENT_POSITION: 4,
+    Reg.VELOCITY_TRAJECTORY: 4,
+    Reg.POSITION_TRAJECTORY: 4,
+    Reg.PRESENT_INPUT_VOLTAGE: 2,
     Reg.PRESENT_TEMPERATURE: 1,
 }
 
@@ -80,21 +108,33 @@ class HardwareErrorBit(IntFlag):
 
 
 def describe_hardware_error(bits: int) -> str:
-    names = [b.name.lower().replace("_", " ") for b in HardwareErrorBit if bits & b]
+    """Hardware Error Status bits in words ("overload, overheating"), or the hex value."""
+    names = [str(b.name).lower().replace("_", " ") for b in HardwareErrorBit if bits & b]
     return ", ".join(names) if names else f"0x{bits:02x}"
 
 
 # Protocol 2.0 status packet error numbers (low 7 bits of the error byte).
 STATUS_ERRORS = {
-    1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data range error",
-    5: "data length error", 6: "data limit error", 7: "access error",
+    1: "result fail",
+    2: "instruction error",
+    3: "CRC error",
+    4: "data range error",
+    5: "data length error",
+    6: "data limit error",
+    7: "access error",
 }
 
 # dynamixel_sdk COMM_* result codes.
 COMM_RESULTS = {
-    0: "success", -1000: "port busy", -1001: "tx failed", -1002: "rx failed",
-    -2000: "bad instruction packet", -3000: "rx waiting", -3001: "no status packet (timeout)",
-    -3002: "corrupt status packet (CRC/length)", -9000: "not available",
+    0: "success",
+    -1000: "port busy",
+    -1001: "tx failed",
+    -1002: "rx failed",
+    -2000: "bad instruction packet",
+    -3000: "rx waiting",
+    -3001: "no status packet (timeout)",
+    -3002: "corrupt status packet (CRC/length)",
+    -9000: "not available",
 }
 
 
@@ -103,7 +143,7 @@ class _ServoErrorMixin:
     register: int | None
     code: int | None
 
-    def _init_fields(self, servo_id, register, code) -> None:
+    def _init_fields(self, servo_id: int | None, register: int | None, code: int | None) -> None:
         self.servo_id = servo_id
         self.register = None if register is None else int(register)
         self.code = code
@@ -112,8 +152,9 @@ class _ServoErrorMixin:
 class ServoCommunicationError(CommunicationError, _ServoErrorMixin):
     """No, late or corrupt reply, or the port vanished. ``code`` is the SDK COMM_* result."""
 
-    def __init__(self, message: str, *, servo_id: int | None = None, register: int | None = None,
-                 code: int | None = None) -> None:
+    def __init__(
+        self, message: str, *, servo_id: int | None = None, register: int | None = None, code: int | None = None
+    ) -> None:
         super().__init__(message)
         self._init_fields(servo_id, register, code)
 
@@ -121,8 +162,15 @@ class ServoCommunicationError(CommunicationError, _ServoErrorMixin):
 class ServoDeviceError(DeviceError, _ServoErrorMixin):
     """A servo reported an error. ``code``: status error number or hardware error bits."""
 
-    def __init__(self, message: str, *, servo_id: int | None = None, register: int | None = None,
-                 code: int | None = None, problems: tuple = ()) -> None:
+    def __init__(
+        self,
+        message: str,
+        *,
+        servo_id: int | None = None,
+        register: int | None = None,
+        code: int | None = None,
+        problems: Sequence[tuple[int, str]] = (),
+    ) -> None:
         super().__init__(message)
         self._init_fields(servo_id, register, code)
         self.problems = tuple(problems)
@@ -132,7 +180,8 @@ class ServoDeviceError(DeviceError, _ServoErrorMixin):
 class ServoHardwareError(ServoDeviceError):
     """Hardware Error Status (70) is non-zero (overload, overheating, ...); reboot to clear."""
 
-    reading = None
+    reading: RawReading | None = None
+    """The sync read that reported the error (set by ``DynamixelCables.read_raw``), if any."""
 
 
 class HandshakeError(ServoDeviceError):
@@ -144,10 +193,12 @@ class SetupError(ServoDeviceError):
 
 
 def ticks_per_mm(spool_radius_mm: float) -> float:
+    """Position ticks per mm of cable on a spool of ``spool_radius_mm`` (4096 ticks a turn)."""
     return TICKS_PER_REV / (2.0 * math.pi * spool_radius_mm)
 
 
 def signed(value: int, size: int) -> int:
+    """Two's-complement value of a ``size``-byte register read as unsigned."""
     bits = 8 * size
     value &= (1 << bits) - 1
     return value - (1 << bits) if value >= 1 << (bits - 1) else value

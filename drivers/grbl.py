@@ -5,16 +5,31 @@ $102 (steps/mm) and $132 (Z travel) against the config, without rewriting them;
 ``configure()`` writes them explicitly. The slide counts as homed only after a ``$H`` in
 this session; alarms that lose position (1, 3, 6-9) clear it. Moves are absolute
 ``G90 G1 Z.. F..`` clamped to ``travel_mm``; insertion h = home_h_mm + h_direction * MPos_z.
+
+Per-tick calls never block beyond ``call_budget_s``: ``state()`` reads the status the link's
+reader thread polled (``SlideState.age_s`` says how old it is; older than ``status_timeout_s``
+raises), ``move_to()`` queues its line (a newer target replaces one not yet sent) and waits
+at most the budget for the ``ok``; a later ``error:N`` is raised by the next call. ``reset()``
+returns within the budget too (its sequence runs on a thread: status "resetting"); ``open()``
+is bounded by ``banner_timeout_s``.
 """
+
 from __future__ import annotations
 
 import math
+import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from vertip.core.errors import DeviceError, InvalidInputError
-from vertip.drivers.grbl_link import (GRBL_ALARMS, POSITION_KEPT_ALARMS, GrblAlarm, GrblCommunicationError,
-                                      GrblError, GrblLink, GrblStatus)
+from vertip.drivers.grbl_codes import GRBL_ALARMS, POSITION_KEPT_ALARMS, GrblAlarm, GrblError
+from vertip.drivers.grbl_link import (
+    GrblCommunicationError,
+    GrblLink,
+    GrblResetError,
+    GrblStatus,
+    _Pending,
+)
 from vertip.drivers.hwconfig import SlideConfig
 from vertip.drivers.interfaces import SlideState
 
@@ -32,30 +47,38 @@ class GrblSetupError(DeviceError):
 class GrblSlide:
     """``Slide`` over GRBL. ``pump()`` returns the ``Pump`` sharing this board's link."""
 
-    def __init__(self, config: SlideConfig, *, link: GrblLink | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, config: SlideConfig, *, link: GrblLink | None = None, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.config = config
-        self.travel_mm = tuple(config.travel_mm)
+        lo, hi = config.travel_mm
+        self.travel_mm = (float(lo), float(hi))
         self.link = link or GrblLink(config, clock=clock)
         self._homed = False
         self._homing = False
         self._homing_error: Exception | None = None
+        self._late_error: Exception | None = None
+        self._resetting: threading.Thread | None = None
         self._opened = False
         self.setup_problems: tuple[str, ...] = ()
         self.link.on_alarm.append(self._on_alarm)
 
-    def pump(self) -> "GrblPump":
+    def pump(self) -> GrblPump:
+        """The pump relay on this board's flood-coolant output (M8/M9), sharing the link."""
         return GrblPump(self.link)
 
     # ---- life cycle ---------------------------------------------------------------------
-    def __enter__(self) -> "GrblSlide":
+    def __enter__(self) -> GrblSlide:
         self.open()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def open(self, *, check_setup: bool = True) -> None:
+        """Open the link and read the settings; with ``check_setup``, wrong settings (homing or
+        soft limits off, wrong steps/mm or travel) raise ``GrblSetupError`` naming each.
+        """
         if self._opened:
             return
         self.link.open()
@@ -97,6 +120,8 @@ class GrblSlide:
         """Send ``$H``; returns once sent. ``state().status`` is "homing" until it completes."""
         if self._homing:
             return
+        if self.resetting:
+            raise DeviceError("slide is resetting: home once state().status is no longer 'resetting'")
         self._homing_error = None
         self._homing, self._homed = True, False
         try:
@@ -105,7 +130,7 @@ class GrblSlide:
             self._homing = False
             raise
 
-    def _homing_done(self, p) -> None:
+    def _homing_done(self, p: _Pending) -> None:
         self._homing = False
         self._homing_error = p.error
         self._homed = p.error is None
@@ -119,16 +144,32 @@ class GrblSlide:
             raise InvalidInputError(f"move_to needs finite h and feed > 0, got h={h_mm!r} feed={feed_mm_s!r}")
         if self._homing:
             raise DeviceError("slide is homing")
+        if self.resetting:
+            raise DeviceError("slide is resetting")
         if not self._homed:
             raise DeviceError("slide is not homed: call home() first")
         lo, hi = self.travel_mm
         h = min(max(h, lo), hi)
         f = min(f, self.config.max_feed_mm_s)
         z = self.config.z_from_h(h)
-        self.link.command(f"G90 G1 Z{z:.3f} F{f * 60.0:.1f}")
+        self._raise_late()
+        p = self.link.enqueue(f"G90 G1 Z{z:.3f} F{f * 60.0:.1f}", key="motion", on_done=self._move_done)
+        if p.done.wait(self.config.call_budget_s) and p.error is not None:
+            self._late_error = None
+            raise p.error
         return h
 
+    def _move_done(self, p: _Pending) -> None:
+        if p.error is not None and not isinstance(p.error, (GrblAlarm, GrblResetError)):  # shown by state()
+            self._late_error = p.error
+
+    def _raise_late(self) -> None:
+        err, self._late_error = self._late_error, None
+        if err is not None:
+            raise err
+
     def feed_hold(self) -> None:
+        """Realtime ``!``: decelerate and hold (position kept; ``reset`` continues)."""
         self.link.realtime(b"!")
 
     def resume(self) -> None:
@@ -139,35 +180,74 @@ class GrblSlide:
         """Soft reset 0x18: motion stops now (GRBL raises ALARM:3 if it was moving)."""
         self._homing = False
         self.link.soft_reset()
+        self._late_error = None
 
-    def reset(self) -> None:
-        """Soft reset, then unlock ($X) if locked. Homed is kept only if position survived."""
+    def reset(self, *, wait: bool = False) -> None:
+        """Soft reset, then unlock ($X) if locked; clears the alarm and a homing error. Homed
+        is kept only if position survived.
+
+        The sequence (wait for GRBL's "[MSG:Reset to continue]" after a limit alarm, 0x18
+        resent until a banner answers, $X) takes up to ~0.6 s after an alarm and at most
+        ``banner_timeout_s``: it runs on its own thread and this call returns within
+        ``call_budget_s``; ``state().status`` is "resetting" until it ends, and a failure is
+        raised by the next ``state()``. ``wait=True`` (CLI, tests) blocks and raises directly."""
+        if self._resetting is not None and self._resetting.is_alive():
+            if wait:
+                self._resetting.join(self.config.banner_timeout_s + 2 * self.config.status_timeout_s + 1.0)
+                self._raise_late()
+            return
         was_alarm = self.link.alarm
-        try:
-            st = self.link.status()
-            moving = st.state in ("Run", "Jog", "Home") or st.state.startswith("Hold")
-        except GrblCommunicationError:
-            moving = True
+        st = self.link.last_status
+        moving = (
+            st is None
+            or self.link.status_age_s() > self.config.status_timeout_s
+            or st.state in ("Run", "Jog", "Home")
+            or st.state.startswith("Hold")
+        )
         self._homing = False
-        self.link.soft_reset()
         if moving or (was_alarm is not None and was_alarm not in POSITION_KEPT_ALARMS):
             self._homed = False
-        # reports that arrive after the banner / after the 'ok' describe the new state
-        if self.link.wait_status(after_s=self.link.now()).state == "Alarm":
-            self.link.command("$X")
-            self.link.wait_status(after_s=self.link.now())
-        self.link.alarm = None
+        self._late_error = None
+        self._resetting = threading.Thread(target=self._reset_sequence, name="grbl-reset", daemon=True)
+        self._resetting.start()
+        self._resetting.join(None if wait else self.config.call_budget_s)
+        if wait:
+            self._raise_late()
+
+    def _reset_sequence(self) -> None:
+        try:
+            self.link.soft_reset()
+            self._homing_error = None  # the reset failed the pending $H / move
+            # reports that arrive after the banner / after the 'ok' describe the new state
+            if self.link.wait_status(after_s=self.link.now()).state == "Alarm":
+                self.link.command("$X")
+                self.link.wait_status(after_s=self.link.now())
+            self.link.alarm = None
+            self._late_error = None
+        except Exception as exc:  # shown by the next state() / move_to()
+            self._late_error = exc
+
+    @property
+    def resetting(self) -> bool:
+        """A soft reset started by ``reset`` is still waiting for GRBL's banner."""
+        return self._resetting is not None and self._resetting.is_alive()
 
     def state(self) -> SlideState:
+        """Never waits: the last polled status (``age_s``); stale or a late move error raises."""
+        self._raise_late()
         st = self.link.status()
         h = self.config.h_from_z(st.mpos_z_mm)
         alarm = None
-        if self._homing or st.state == "Home":
+        if self.resetting:
+            status = "resetting"
+        elif self._homing or st.state == "Home":
             status = "homing"
         elif st.state == "Alarm":
             status = "alarm"
             code = self.link.alarm
-            alarm = f"ALARM:{code} {GRBL_ALARMS.get(code, '')}".strip() if code is not None else "locked (home or unlock)"
+            alarm = (
+                f"ALARM:{code} {GRBL_ALARMS.get(code, '')}".strip() if code is not None else "locked (home or unlock)"
+            )
         elif st.state.startswith("Hold") or st.state.startswith("Door"):
             status = "hold"
         elif st.state in ("Run", "Jog"):
@@ -176,9 +256,22 @@ class GrblSlide:
             status = "idle" if self._homed else "unhomed"
         if self._homing_error is not None and status != "alarm":
             alarm = str(self._homing_error)
-        return SlideState(t_s=st.t_s, position_mm=h, status=status, homed=self._homed, alarm=alarm)
+        return SlideState(
+            t_s=st.t_s,
+            position_mm=h,
+            status=status,
+            homed=self._homed,
+            alarm=alarm,
+            age_s=max(0.0, self.link.now() - st.t_s),
+        )
+
+    def last_position_mm(self) -> float | None:
+        """h from the last status report, however old (None before the first); no side effects."""
+        st = self.link.last_status
+        return None if st is None else self.config.h_from_z(st.mpos_z_mm)
 
     def raw_status(self) -> GrblStatus:
+        """The latest parsed ``?`` report (Z in GRBL machine mm, not insertion h)."""
         return self.link.status()
 
     # ---- internals ------------------------------------------------------------------------
@@ -212,24 +305,42 @@ class GrblPump:
         self.link = link
         self._commanded = False
         self._opened = False
+        self._late_error: Exception | None = None
 
-    def __enter__(self) -> "GrblPump":
+    def __enter__(self) -> GrblPump:
         self.open()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def open(self) -> None:
+        """Share the slide's link (idempotent)."""
         if not self._opened:
             self.link.open()
             self._opened = True
 
     def set(self, on: bool) -> None:
-        self.link.command("M8" if on else "M9")
+        """M8/M9, waiting at most ``call_budget_s`` for the ``ok`` (a late error raises next time)."""
+        err, self._late_error = self._late_error, None
+        if err is not None:
+            raise err
+        st = self.link.last_status
+        if not on and (self.link.needs_reset or (st is not None and st.state == "Alarm" and not st.flood_on)):
+            self._commanded = False  # GRBL's alarm already dropped the coolant pin and locks out M9 (error:9)
+            return
+        p = self.link.enqueue("M8" if on else "M9", key="coolant", on_done=self._done)
+        if p.done.wait(self.link.config.call_budget_s) and p.error is not None:
+            self._late_error = None
+            raise p.error
         self._commanded = bool(on)
 
+    def _done(self, p: _Pending) -> None:
+        if p.error is not None and not isinstance(p.error, (GrblAlarm, GrblResetError)):
+            self._late_error = p.error
+
     def is_on(self) -> bool:
+        """The coolant pin as GRBL last reported it; what was commanded when it does not report."""
         try:
             flood = self.link.status().flood_on
         except GrblCommunicationError:

@@ -1,4 +1,5 @@
 """GRBL 1.1 error and alarm codes with their documented meaning, and the typed errors."""
+
 from __future__ import annotations
 
 from vertip.core.errors import DeviceError
@@ -39,7 +40,9 @@ GRBL_ERRORS = {
     34: "A G2 or G3 arc, traced with the radius definition, had a mathematical error.",
     35: "A G2 or G3 arc, traced with the offset definition, is missing the IJK offset word.",
     36: "There are unused, leftover G-code words that aren't used by any command in the block.",
-    37: "The G43.1 dynamic tool length offset command cannot apply an offset to an axis other than its configured axis.",
+    37: (
+        "The G43.1 dynamic tool length offset command cannot apply an offset to an axis other than its configured axis."
+    ),
     38: "Tool number greater than max supported value.",
 }
 GRBL_ALARMS = {
@@ -54,7 +57,10 @@ GRBL_ALARMS = {
     9: "Homing fail. Could not find limit switch within search distance.",
 }
 POSITION_KEPT_ALARMS = {2}  # GRBL keeps machine position after these
-CRITICAL_ALARMS = {1, 2, 3, 6, 7, 8, 9}  # GRBL waits for a reset after these
+CRITICAL_ALARMS = {1, 2}
+"""Hard and soft limit: GRBL prints "[MSG:Reset to continue]" and ignores every line until a
+soft reset. GRBL 1.1h discards a reset that arrives before that message (about 500 ms after
+the ALARM line). Other alarms (3, 6-9) come with their own reset: a banner follows them."""
 
 
 class GrblError(DeviceError):

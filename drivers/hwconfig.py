@@ -4,18 +4,21 @@ Units are in the field names. Channel order of ``dynamixel.cables`` is the order
 ``RobotGeometry.cables``. Unknown keys, duplicate servo ids, wrong types and non-finite
 numbers raise ``ConfigError`` naming the offending key. See ``hardware.example.toml``.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import tomllib
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, TypeVar
 
 from vertip.core.config import RobotGeometry
 from vertip.core.errors import ConfigError
+from vertip.core.validation import check, check_choice, require
 
 MA_PER_CURRENT_UNIT = 2.69  # XM430-W350 Present/Goal Current resolution
 DXL_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)
@@ -35,13 +38,11 @@ class CableChannel:
     """Goal Current in current-based position mode: the cable tension cap."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.servo_id <= 252:
-            raise ConfigError(f"servo_id must be in 0..252, got {self.servo_id}")
-        if self.direction not in (1, -1):
-            raise ConfigError(f"direction must be +1 or -1, got {self.direction}")
-        _require(self.spool_radius_mm > 0, f"spool_radius_mm must be > 0, got {self.spool_radius_mm}")
-        _require(self.pretension_offset_mm >= 0, f"pretension_offset_mm must be >= 0, got {self.pretension_offset_mm}")
-        _require(self.tension_limit_ma > 0, f"tension_limit_ma must be > 0, got {self.tension_limit_ma}")
+        check("servo_id", self.servo_id, ge=0, le=252, integer=True)
+        check_choice("direction", self.direction, (1, -1))
+        check("spool_radius_mm", self.spool_radius_mm, gt=0)
+        check("pretension_offset_mm", self.pretension_offset_mm, ge=0)
+        check("tension_limit_ma", self.tension_limit_ma, gt=0)
 
 
 @dataclass(frozen=True)
@@ -63,29 +64,50 @@ class DynamixelConfig:
     """Extra attempts per bus transaction before a typed error."""
     sdk_latency_timer_ms: int = 16
     """dynamixel_sdk.port_handler.LATENCY_TIMER; packet timeout is about 2x this + 2 ms."""
+    bus_watchdog_ms: int = 200
+    """XM430 Bus Watchdog (98), armed while torque is on: a servo that hears no instruction for
+    this long stops and locks its goals (4 ticks at 20 Hz; multiple of 20 ms, 20..2540; 0 = off)."""
+    reboot_timeout_s: float = 1.0
+    """How long a rebooted servo may take to answer a ping again."""
 
     def __post_init__(self) -> None:
-        _require(len(self.cables) > 0, "dynamixel.cables: at least one cable needed")
+        require(len(self.cables) > 0, "dynamixel.cables", list(self.cables), "at least one cable")
         ids = [c.servo_id for c in self.cables]
         dup = sorted({i for i in ids if ids.count(i) > 1})
         if dup:
-            raise ConfigError(f"dynamixel.cables: duplicate servo_id {dup}")
-        if self.baud_bps not in DXL_BAUDS:
-            raise ConfigError(f"dynamixel.baud_bps must be one of {DXL_BAUDS}, got {self.baud_bps}")
-        _require(0 < self.current_limit_ma <= 3209, f"dynamixel.current_limit_ma must be in (0, 3209], got {self.current_limit_ma}")
+            raise ConfigError(
+                f"dynamixel.cables: duplicate servo_id {dup}",
+                key="dynamixel.cables",
+                value=dup,
+                allowed="distinct servo ids",
+            )
+        check_choice("dynamixel.baud_bps", self.baud_bps, DXL_BAUDS)
+        check("dynamixel.current_limit_ma", self.current_limit_ma, gt=0, le=3209)
         for i, c in enumerate(self.cables):
-            if c.tension_limit_ma > self.current_limit_ma:
-                raise ConfigError(f"dynamixel.cables[{i}].tension_limit_ma ({c.tension_limit_ma}) exceeds "
-                                  f"dynamixel.current_limit_ma ({self.current_limit_ma})")
-        _require(0 <= self.return_delay_us <= 508 and self.return_delay_us % 2 == 0,
-                 f"dynamixel.return_delay_us must be even in 0..508, got {self.return_delay_us}")
-        _require(self.travel_mm is None or self.travel_mm > 0, f"dynamixel.travel_mm must be > 0, got {self.travel_mm}")
-        _require(self.profile_velocity_rpm >= 0, "dynamixel.profile_velocity_rpm must be >= 0")
-        _require(0 <= self.retries <= 10, f"dynamixel.retries must be in 0..10, got {self.retries}")
-        _require(1 <= self.sdk_latency_timer_ms <= 1000, "dynamixel.sdk_latency_timer_ms must be in 1..1000")
+            check(f"dynamixel.cables[{i}].tension_limit_ma", c.tension_limit_ma, gt=0, le=self.current_limit_ma)
+        check("dynamixel.return_delay_us", self.return_delay_us, ge=0, le=508, integer=True)
+        require(
+            self.return_delay_us % 2 == 0,
+            "dynamixel.return_delay_us",
+            self.return_delay_us,
+            "even (register unit 2 us)",
+        )
+        if self.travel_mm is not None:
+            check("dynamixel.travel_mm", self.travel_mm, gt=0)
+        check("dynamixel.profile_velocity_rpm", self.profile_velocity_rpm, ge=0)
+        check("dynamixel.retries", self.retries, ge=0, le=10, integer=True)
+        check("dynamixel.sdk_latency_timer_ms", self.sdk_latency_timer_ms, ge=1, le=1000, integer=True)
+        require(
+            self.bus_watchdog_ms == 0 or (20 <= self.bus_watchdog_ms <= 2540 and self.bus_watchdog_ms % 20 == 0),
+            "dynamixel.bus_watchdog_ms",
+            self.bus_watchdog_ms,
+            "0 (off) or a multiple of 20 in [20, 2540]",
+        )
+        check("dynamixel.reboot_timeout_s", self.reboot_timeout_s, gt=0)
 
     @property
     def servo_ids(self) -> tuple[int, ...]:
+        """Bus id of each cable's servo, in channel order."""
         return tuple(c.servo_id for c in self.cables)
 
 
@@ -108,22 +130,45 @@ class SlideConfig:
     homing_timeout_s: float = 30.0
     status_poll_hz: float = 20.0
     status_timeout_s: float = 0.5
-    """A status report older than this is a communication error."""
+    """A status report older than this is a communication error (``state()`` raises)."""
+    call_budget_s: float = 0.02
+    """Longest a per-tick call (``state``, ``move_to``, pump ``set``) waits for GRBL; an answer
+    that comes later completes in the reader thread (a late error surfaces on the next call)."""
+    reset_retry_s: float = 0.6
+    """A soft reset not answered by a banner within this is sent again (GRBL 1.1h drops a reset
+    that arrives in the ~500 ms after a limit alarm), until ``banner_timeout_s``."""
+    reset_window_s: float = 1.0
+    """After ALARM:1/2, wait at most this for "[MSG:Reset to continue]" before resetting."""
 
     def __post_init__(self) -> None:
-        _require(self.baud_bps > 0, "slide.baud_bps must be > 0")
-        _require(self.steps_per_mm > 0, "slide.steps_per_mm must be > 0")
-        if len(self.travel_mm) != 2 or not self.travel_mm[0] < self.travel_mm[1]:
-            raise ConfigError(f"slide.travel_mm must be [min, max] with min < max, got {list(self.travel_mm)}")
-        _require(self.h_direction in (1, -1), f"slide.h_direction must be +1 or -1, got {self.h_direction}")
-        for name in ("max_feed_mm_s", "banner_timeout_s", "command_timeout_s", "homing_timeout_s",
-                     "status_poll_hz", "status_timeout_s"):
-            _require(getattr(self, name) > 0, f"slide.{name} must be > 0")
+        check("slide.baud_bps", self.baud_bps, gt=0, integer=True)
+        check("slide.steps_per_mm", self.steps_per_mm, gt=0)
+        require(
+            len(self.travel_mm) == 2 and self.travel_mm[0] < self.travel_mm[1],
+            "slide.travel_mm",
+            list(self.travel_mm),
+            "[min, max] with min < max",
+        )
+        check_choice("slide.h_direction", self.h_direction, (1, -1))
+        for name in (
+            "max_feed_mm_s",
+            "banner_timeout_s",
+            "command_timeout_s",
+            "homing_timeout_s",
+            "status_poll_hz",
+            "status_timeout_s",
+            "call_budget_s",
+            "reset_retry_s",
+        ):
+            check(f"slide.{name}", getattr(self, name), gt=0)
+        check("slide.reset_window_s", self.reset_window_s, ge=0)
 
     def z_from_h(self, h_mm: float) -> float:
+        """GRBL machine Z (mm) of insertion ``h_mm`` (Z = h_direction * (h - home_h_mm))."""
         return self.h_direction * (h_mm - self.home_h_mm)
 
     def h_from_z(self, z_mm: float) -> float:
+        """Insertion h (mm) of GRBL machine Z ``z_mm`` (inverse of ``z_from_h``)."""
         return self.home_h_mm + self.h_direction * z_mm
 
 
@@ -134,8 +179,17 @@ class PumpConfig:
     enabled: bool = True
 
 
+CAMERA_KINDS = ("realsense", "virtual", "absent")
+
+
 @dataclass(frozen=True)
 class RealSenseConfig:
+    """The tracking camera (``[camera]``): kind, device, image size (px) and rate (Hz), frame timeout."""
+
+    kind: str = "realsense"
+    """"realsense": the D435; "virtual": frames rendered from the measured cable state (no
+    camera needed, closed loop over the model; see drivers/virtual_camera.py); "absent": no
+    frames, the console runs open loop."""
     serial: str = ""
     """Device serial number; "" = the first device found."""
     width_px: int = 640
@@ -144,9 +198,11 @@ class RealSenseConfig:
     frame_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:
-        _require(self.width_px > 0 and self.height_px > 0, "camera width_px/height_px must be > 0")
-        _require(self.fps_hz > 0, "camera.fps_hz must be > 0")
-        _require(self.frame_timeout_s > 0, "camera.frame_timeout_s must be > 0")
+        check_choice("camera.kind", self.kind, CAMERA_KINDS)
+        check("camera.width_px", self.width_px, gt=0, integer=True)
+        check("camera.height_px", self.height_px, gt=0, integer=True)
+        check("camera.fps_hz", self.fps_hz, gt=0, integer=True)
+        check("camera.frame_timeout_s", self.frame_timeout_s, gt=0)
 
 
 @dataclass(frozen=True)
@@ -165,12 +221,18 @@ class EndoscopeConfig:
     frame_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:
-        _require(self.width_px > 0 and self.height_px > 0, "endoscope width_px/height_px must be > 0")
-        _require(self.fps_hz > 0 and self.frame_timeout_s > 0, "endoscope fps_hz/frame_timeout_s must be > 0")
+        check("endoscope.width_px", self.width_px, gt=0, integer=True)
+        check("endoscope.height_px", self.height_px, gt=0, integer=True)
+        check("endoscope.fps_hz", self.fps_hz, gt=0, integer=True)
+        check("endoscope.frame_timeout_s", self.frame_timeout_s, gt=0)
+        for name in ("fx_px", "fy_px", "cx_px", "cy_px"):
+            check(f"endoscope.{name}", getattr(self, name), ge=0)
 
 
 @dataclass(frozen=True)
 class HardwareConfig:
+    """The whole hardware file: servo bus, slide, tracking camera, pump, optional endoscope."""
+
     dynamixel: DynamixelConfig
     slide: SlideConfig
     camera: RealSenseConfig = field(default_factory=RealSenseConfig)
@@ -180,14 +242,19 @@ class HardwareConfig:
     def check_geometry(self, geometry: RobotGeometry) -> None:
         """Cross-check against the robot geometry (channel count, travel limits)."""
         if len(self.dynamixel.cables) != geometry.n_cables:
-            raise ConfigError(f"dynamixel.cables has {len(self.dynamixel.cables)} entries, geometry has "
-                              f"{geometry.n_cables} cables (channel order = RobotGeometry.cables)")
+            raise ConfigError(
+                f"dynamixel.cables has {len(self.dynamixel.cables)} entries, geometry has "
+                f"{geometry.n_cables} cables (channel order = RobotGeometry.cables)"
+            )
         lo, hi = self.slide.travel_mm
         if lo < geometry.slide_min_mm or hi > geometry.slide_max_mm:
-            raise ConfigError(f"slide.travel_mm {list(self.slide.travel_mm)} leaves the geometry's slide range "
-                              f"[{geometry.slide_min_mm}, {geometry.slide_max_mm}]")
+            raise ConfigError(
+                f"slide.travel_mm {list(self.slide.travel_mm)} leaves the geometry's slide range "
+                f"[{geometry.slide_min_mm}, {geometry.slide_max_mm}]"
+            )
 
-    def with_ports(self, *, dynamixel_port: str | None = None, slide_port: str | None = None) -> "HardwareConfig":
+    def with_ports(self, *, dynamixel_port: str | None = None, slide_port: str | None = None) -> HardwareConfig:
+        """The same config with the servo and/or slide serial ports replaced (emulators, CLI flags)."""
         dxl = self.dynamixel if dynamixel_port is None else dataclasses.replace(self.dynamixel, port=dynamixel_port)
         slide = self.slide if slide_port is None else dataclasses.replace(self.slide, port=slide_port)
         return dataclasses.replace(self, dynamixel=dxl, slide=slide)
@@ -195,9 +262,8 @@ class HardwareConfig:
 
 # ---- parsing ---------------------------------------------------------------------------
 
-def _require(ok: bool, message: str) -> None:
-    if not ok:
-        raise ConfigError(message)
+
+_T = TypeVar("_T")
 
 
 def _convert(tp: Any, value: Any, where: str) -> Any:
@@ -208,7 +274,7 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
             return None
         inner = [a for a in args if a is not type(None)]
         return _convert(inner[0], value, where)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return build(tp, value, where)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
@@ -217,7 +283,7 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
             return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true/false, got {value!r}")
@@ -239,16 +305,16 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported field type {tp!r}")  # pragma: no cover - programming error
 
 
-def build(cls: type, data: Any, where: str):
+def build(cls: type[_T], data: Any, where: str) -> _T:
     """Build frozen dataclass ``cls`` from a mapping, rejecting unknown and missing keys."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
-    fields_ = {f.name: f for f in dataclasses.fields(cls)}
+    fields_ = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]  # cls is a dataclass
     for key in data:
         if key not in fields_:
             raise ConfigError(f"{where}: unknown key {key!r} ({where}.{key}); allowed: {sorted(fields_)}")
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     for name, f in fields_.items():
         if name in data:
             kwargs[name] = _convert(hints[name], data[name], f"{where}.{name}")
@@ -257,10 +323,17 @@ def build(cls: type, data: Any, where: str):
     try:
         return cls(**kwargs)
     except ConfigError as exc:
+        if exc.key is not None:  # a field's own check: name it by its full path
+            head, _, last = where.rpartition(".")
+            first, _, rest = exc.key.partition(".")
+            key = f"{head}.{exc.key}" if rest and first == last else f"{where}.{exc.key}"
+            raise ConfigError(key=key, value=exc.value, allowed=exc.allowed) from None
         raise ConfigError(f"{where}: {exc}") from None
 
 
 def parse_hardware_config(data: Mapping[str, Any], geometry: RobotGeometry | None = None) -> HardwareConfig:
+    """Validate a parsed hardware TOML table (see ``hardware.example.toml``); ``geometry`` adds
+    the cross-checks (cable count, slide range). Raises ``ConfigError`` naming the key."""
     cfg = build(HardwareConfig, data, "hardware")
     if geometry is not None:
         cfg.check_geometry(geometry)

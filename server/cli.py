@@ -5,6 +5,7 @@ A command module exposes ``register(subparsers)`` which adds its parser and sets
 Benchmarks are `vertip bench NAME`, one module ``vertip.server.commands.bench_NAME`` each,
 exposing ``add_arguments(parser)`` and ``run(args) -> dict`` (printed as JSON).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -12,8 +13,8 @@ import importlib
 import json
 import sys
 
-COMMANDS = ("kin", "serve", "run", "replay", "report", "doctor", "calibrate")
-BENCHES = ("ik", "tracking", "drivers", "loop", "suction")
+COMMANDS = ("kin", "serve", "run", "replay", "report", "export", "sweep", "doctor", "calibrate")
+BENCHES = ("ik", "tracking", "drivers", "loop", "suction", "rigid", "http")
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -25,6 +26,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``vertip`` argparse parser with every available command and ``bench`` sub-command registered."""
     parser = argparse.ArgumentParser(prog="vertip", description="Vertip soft-robot suction console")
     sub = parser.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
@@ -52,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``vertip`` CLI; returns the exit code (2 with the message on stderr for a VertipError)."""
     from vertip.core.errors import VertipError
 
     parser = build_parser()

@@ -1,4 +1,5 @@
 """Last guard before actuators: clamp to geometry limits, refuse NaN (pure)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,5 +30,4 @@ def guard(geometry: RobotGeometry, cmd: Command) -> Command:
     if not geometry.slide_min_mm <= h <= geometry.slide_max_mm:
         h = float(np.clip(h, geometry.slide_min_mm, geometry.slide_max_mm))
         hits.append("slide_travel")
-    return Command(psi_rad=psi, cables_mm=q, slide_mm=h, pump_on=bool(cmd.pump_on),
-                   clamped=tuple(dict.fromkeys(hits)))
+    return Command(psi_rad=psi, cables_mm=q, slide_mm=h, pump_on=bool(cmd.pump_on), clamped=tuple(dict.fromkeys(hits)))

@@ -3,10 +3,12 @@
 The loop only relies on the method shapes below, so tests can pass a stand-in and the
 hardware rig uses the same chain as the simulator.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -15,24 +17,46 @@ from vertip.core.config import RobotGeometry
 
 @dataclass
 class Pipeline:
+    """The perception-estimation-control chain a loop runs: tracker, estimator, controller factory, camera-to-RCM
+    transform (4x4, mm) and the dynamics shown in status."""
+
     tracker: Any  # .track(frame) -> Measurement
     estimator: Any  # .update(meas | None, now_s) -> TipState ; .reset(...) optional
     make_controller: Callable[[str], Any]  # mode "closed"|"open" -> obj with .reset(psi, h), .update(...)
     camera_to_rcm: np.ndarray | None = None
+    dynamics: dict | None = None  # the identified dynamics the default law uses (shown in status)
 
 
-def default_pipeline(geometry: RobotGeometry, rig: Any) -> Pipeline:
-    """Pipeline from the simulator/control engineer's core modules (see notes/CONTRACT.md)."""
+def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:
+    """The default pipeline: core's marker tracker, tip estimator and tip controller."""
     from vertip.core.control import ControllerConfig, TipController
     from vertip.core.estimation import TipEstimator
     from vertip.core.tracking import MarkerTracker
 
-    h = np.asarray(getattr(rig, "camera_to_rcm", None) if getattr(rig, "camera_to_rcm", None) is not None
-                   else np.eye(4), float)
-    tracker = MarkerTracker(h, intrinsics=rig.camera.intrinsics)
+    h = np.asarray(
+        getattr(rig, "camera_to_rcm", None) if getattr(rig, "camera_to_rcm", None) is not None else np.eye(4), float
+    )
+    tracker = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=geometry.markers.spec_dict())
     estimator = TipEstimator(geometry)
 
-    def make_controller(mode: str):
-        return TipController(geometry, ControllerConfig(mode=mode))
+    if dynamics is not None:  # identified robot: the default law's model and compensation from the file
+        from dataclasses import replace
 
-    return Pipeline(tracker=tracker, estimator=estimator, make_controller=make_controller, camera_to_rcm=h)
+        from vertip.core.identification import controller_setup
+
+        g_c, cfg_c = controller_setup(dynamics, geometry)
+
+        def make_controller(mode: str):
+            return TipController(g_c, replace(cfg_c, mode=mode))
+    else:
+
+        def make_controller(mode: str):
+            return TipController(geometry, ControllerConfig(mode=mode))
+
+    return Pipeline(
+        tracker=tracker,
+        estimator=estimator,
+        make_controller=make_controller,
+        camera_to_rcm=h,
+        dynamics=None if dynamics is None else dynamics.to_dict(),
+    )

@@ -1,22 +1,38 @@
-"""Play a recording back into the telemetry stream and the viser scene (pause, seek, speed)."""
+"""Play a recording back into one viewer's telemetry stream, or (lease holder only) into the
+shared view: every stream and the viser scene (pause, seek, speed).
+
+Replay ids are random (``p`` + 8 URL-safe characters): a per-stream replay's id is known only
+to the client that started it, so nobody else can steer it."""
+
 from __future__ import annotations
 
 import asyncio
-import itertools
+import secrets
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from vertip.server.loop import telemetry_from_record
 from vertip.server.recording import Recording, dumps
 
-_ids = itertools.count(1)
-
 
 class Replayer:
-    def __init__(self, rec: Recording, recording_id: str, *, speed: float = 1.0,
-                 publish: Callable[[str], None] | None = None, scene: Any = None):
+    """One playback of a recording: its ticks re-sent as telemetry (``publish``) and to ``scene``, on
+    the recording's own time axis (s from its first tick) times ``speed``."""
+
+    def __init__(
+        self,
+        rec: Recording,
+        recording_id: str,
+        *,
+        speed: float = 1.0,
+        publish: Callable[[str], Any] | None = None,
+        scene: Any = None,
+        stream_id: str | None = None,
+    ):
         self.rec, self.recording_id = rec, recording_id
-        self.id = f"p{next(_ids)}"
+        self.id = f"p{secrets.token_urlsafe(6)}"
+        self.stream_id = stream_id  # None: the shared view
         self.speed = float(speed)
         self.publish, self.scene = publish, scene
         geo = rec.header.get("config", {}).get("geometry", {})
@@ -34,11 +50,23 @@ class Replayer:
         self.emitted = 0
 
     def info(self) -> dict[str, Any]:
-        return {"replay_id": self.id, "recording_id": self.recording_id, "t_s": round(self.t_s, 4),
-                "duration_s": self.duration_s, "speed": self.speed, "paused": self.paused, "done": self.done,
-                "truncated": self.rec.truncated, "n_ticks": len(self.ticks)}
+        """Replay id, recording id, position and duration (s), speed, paused/done flags."""
+        return {
+            "replay_id": self.id,
+            "recording_id": self.recording_id,
+            "t_s": round(self.t_s, 4),
+            "duration_s": self.duration_s,
+            "speed": self.speed,
+            "paused": self.paused,
+            "done": self.done,
+            "truncated": self.rec.truncated,
+            "n_ticks": len(self.ticks),
+            "target": "shared" if self.stream_id is None else "stream",
+        }
 
     def control(self, action: str, t_s: float | None = None, speed: float | None = None) -> None:
+        """``pause``, ``play`` (from the start when done), ``seek`` to ``t_s`` (s), ``speed`` (x real time),
+        ``stop``; other actions are ignored."""
         if action == "pause":
             self.paused = True
         elif action == "play":
@@ -53,6 +81,7 @@ class Replayer:
             self._stop = True
 
     def seek(self, t_s: float) -> None:
+        """Jump to replay time ``t_s`` (s, clamped to the recording); the next step emits from there."""
         self.t_s = min(max(0.0, float(t_s)), self.duration_s)
         self._i = 0
         while self._i < len(self.ticks) and self.ticks[self._i]["t_s"] - self.t_start < self.t_s:
@@ -62,8 +91,8 @@ class Replayer:
     def _emit(self, tick: dict[str, Any]) -> None:
         msg = telemetry_from_record(tick, self.n_segments, self.n_cables, replay=True)
         msg["replay_id"] = self.id
-        if self.publish is not None:
-            self.publish(dumps(msg))
+        if self.publish is not None and self.publish(dumps(msg)) is False:
+            self._stop = True  # its viewer's stream is gone
         if self.scene is not None:
             self.scene.update_from_tick(msg)
         self.emitted += 1
@@ -71,7 +100,7 @@ class Replayer:
     def step_to(self, t_s: float) -> int:
         """Emit every tick up to replay time ``t_s``; returns how many (used by tests and the CLI)."""
         n = 0
-        while self._i < len(self.ticks) and self.ticks[self._i]["t_s"] - self.t_start <= t_s + 1e-9:
+        while not self._stop and self._i < len(self.ticks) and self.ticks[self._i]["t_s"] - self.t_start <= t_s + 1e-9:
             self._emit(self.ticks[self._i])
             self._i += 1
             n += 1
@@ -81,6 +110,7 @@ class Replayer:
         return n
 
     async def run(self, tick_s: float = 0.02) -> None:
+        """Emit ticks as replay time advances (every ``tick_s`` s of wall time) until stopped."""
         last = time.monotonic()
         while not self._stop:
             await asyncio.sleep(tick_s)
@@ -89,6 +119,7 @@ class Replayer:
                 self.step_to(self.t_s + (now - last) * self.speed)
             last = now
 
-    def start(self) -> "Replayer":
+    def start(self) -> Replayer:
+        """Start run() as a task on the running event loop; returns self."""
         self.task = asyncio.create_task(self.run(), name=f"replay-{self.id}")
         return self

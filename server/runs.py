@@ -2,6 +2,7 @@
 
 Pure bookkeeping used by the control loop; the loop owns the only mutable instances.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -16,6 +17,7 @@ _ids = itertools.count(1)
 
 
 def new_run_id() -> str:
+    """A new run id (``r1``, ``r2``, ...), unique within this process."""
     return f"r{next(_ids)}"
 
 
@@ -49,9 +51,18 @@ class RunSpec:
             raise InvalidInputError(f"loop must be 'closed' or 'open', got {self.loop!r}")
 
     def header(self) -> dict[str, Any]:
-        return {"kind": self.kind, "name": self.name, "duration_s": self.duration_s, "trials": self.trials,
-                "loop": self.loop, "origin": self.origin, "n_points": int(len(self.points_mm)),
-                "points_mm": np.asarray(self.points_mm).round(4).tolist(), **self.meta}
+        """The run fields written to the recording header; waypoints (RCM frame, mm) rounded to 1e-4 mm."""
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "duration_s": self.duration_s,
+            "trials": self.trials,
+            "loop": self.loop,
+            "origin": self.origin,
+            "n_points": int(len(self.points_mm)),
+            "points_mm": np.asarray(self.points_mm).round(4).tolist(),
+            **self.meta,
+        }
 
     def pump_at(self, t_run_s: float) -> bool:
         """Whether the pump runs at ``t_run_s`` (always ``pump`` without a schedule)."""
@@ -64,7 +75,9 @@ class RunSpec:
         """Reference position and velocity (mm, mm/s) at time ``t_run_s`` (linear interpolation)."""
         t, p = self.t_s, self.points_mm
         tc = float(np.clip(t_run_s, t[0], t[-1]))
-        i = int(np.clip(np.searchsorted(t, tc, side="right") - 1, 0, len(t) - 2))
+        # + 1 ns: a run clock summed tick by tick lands a hair before a node; without it the node's
+        # velocity would be the previous segment's (a one-tick lag of the feed-forward)
+        i = int(np.clip(np.searchsorted(t, tc + 1e-9, side="right") - 1, 0, len(t) - 2))
         a = (tc - t[i]) / (t[i + 1] - t[i])
         pos = p[i] + a * (p[i + 1] - p[i])
         vel = (p[i + 1] - p[i]) / (t[i + 1] - t[i]) if t_run_s < t[-1] else np.zeros(3)
@@ -80,8 +93,10 @@ class RunState:
     recording_id: str | None = None
     status: str = "running"  # running | paused | done | aborted | fault
     trial: int = 1
-    phase: str = "approach"  # approach | track
+    phase: str = "approach"  # approach | settle | track
     t_run_s: float = 0.0
+    settle_left_s: float = 0.0
+    owner: str | None = None  # lease holder who started it (the dead-man watches them)
     approach_ref_mm: np.ndarray | None = None
     started_wall_s: float = 0.0
     result: dict[str, Any] | None = None
@@ -92,13 +107,18 @@ class RunState:
 
     @property
     def progress(self) -> float:
+        """Fraction of the run done over all trials, 0..1 (1 once done)."""
         total = self.spec.duration_s * self.spec.trials
         done = (self.trial - 1) * self.spec.duration_s + (self.t_run_s if self.phase == "track" else 0.0)
         return 1.0 if self.status == "done" else float(np.clip(done / total, 0.0, 1.0))
 
     def log_sample(self, desired_mm: np.ndarray, measured_mm: np.ndarray | None, theta_deg: float | None) -> None:
+        """Record one tracking sample of the current trial: desired and measured tip (RCM frame, mm), angle (deg).
+        Skipped when nothing was measured."""
         while len(self.desired) < self.trial:
-            self.desired.append([]), self.measured.append([]), self.theta.append([])
+            self.desired.append([])
+            self.measured.append([])
+            self.theta.append([])
         if measured_mm is None:
             return
         self.desired[self.trial - 1].append(np.asarray(desired_mm, float))
@@ -106,6 +126,8 @@ class RunState:
         self.theta[self.trial - 1].append(float(theta_deg or 0.0))
 
     def compute_result(self) -> dict[str, Any] | None:
+        """Table I RMSE (mm, deg) over all trials and per trial, truncated to the shortest trial; None before any
+        sample."""
         from vertip.server.recording import rmse_table
 
         trials = [i for i in range(len(self.desired)) if self.desired[i]]
@@ -115,13 +137,30 @@ class RunState:
         des = np.array([self.desired[i][:m] for i in trials])
         mea = np.array([self.measured[i][:m] for i in trials])
         th = np.array([self.theta[i][:m] for i in trials])
-        return {"table": rmse_table(des, mea, th),
-                "per_trial": [rmse_table(des[j:j + 1], mea[j:j + 1], th[j:j + 1]) for j in range(len(trials))],
-                "n_trials": len(trials), "n_samples": m}
+        return {
+            "table": rmse_table(des, mea, th),
+            "per_trial": [rmse_table(des[j : j + 1], mea[j : j + 1], th[j : j + 1]) for j in range(len(trials))],
+            "n_trials": len(trials),
+            "n_samples": m,
+        }
 
     def info(self) -> dict[str, Any]:
+        """The run as the API shows it: id, kind, state, trial, phase, progress, times (s), recording, result."""
         s = self.spec
-        return {"run_id": self.run_id, "kind": s.kind, "name": s.name, "state": self.status, "trial": self.trial,
-                "trials": s.trials, "phase": self.phase, "progress": self.progress, "t_s": self.t_run_s,
-                "duration_s": s.duration_s, "loop": s.loop, "origin": s.origin, "recording_id": self.recording_id,
-                "result": self.result, **({"suction": self.extra} if self.extra else {})}
+        return {
+            "run_id": self.run_id,
+            "kind": s.kind,
+            "name": s.name,
+            "state": self.status,
+            "trial": self.trial,
+            "trials": s.trials,
+            "phase": self.phase,
+            "progress": self.progress,
+            "t_s": self.t_run_s,
+            "duration_s": s.duration_s,
+            "loop": s.loop,
+            "origin": s.origin,
+            "recording_id": self.recording_id,
+            "result": self.result,
+            **({"suction": self.extra} if self.extra else {}),
+        }

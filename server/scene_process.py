@@ -6,12 +6,14 @@ API keeps only a proxy: ticks are coalesced to the newest and sent at most at th
 by one sender thread (callers never block), path/suction/camera updates are sent in order.
 The scene process runs at background priority and exits when its pipe closes.
 """
+
 from __future__ import annotations
 
 import multiprocessing
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -36,8 +38,12 @@ def _scene_main(geometry: RobotGeometry, host: str, port: int, conn) -> None:
         conn.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", scene.url, scene.port))
-    calls = {"tick": scene.push_tick, "planned": scene.set_planned_path, "suction": scene.set_suction,
-             "camera": scene.set_camera}
+    calls: dict[str, Callable[..., None]] = {
+        "tick": scene.push_tick,
+        "planned": scene.set_planned_path,
+        "suction": scene.set_suction,
+        "camera": scene.set_camera,
+    }
     while True:
         try:
             msg = conn.recv()
@@ -46,9 +52,18 @@ def _scene_main(geometry: RobotGeometry, host: str, port: int, conn) -> None:
         if msg[0] == "stop":
             break
         if msg[0] == "stats":
-            conn.send(("stats", {"updates": scene.updates, "viewers": scene.viewer_count(),
-                                 "trace_points": len(scene.trace), "planned": scene.planned_h is not None,
-                                 "suction": scene.suction_h is not None}))
+            conn.send(
+                (
+                    "stats",
+                    {
+                        "updates": scene.updates,
+                        "viewers": scene.viewer_count(),
+                        "trace_points": len(scene.trace),
+                        "planned": scene.planned_h is not None,
+                        "suction": scene.suction_h is not None,
+                    },
+                )
+            )
             continue
         try:
             calls[msg[0]](*msg[1], **msg[2])
@@ -60,12 +75,20 @@ def _scene_main(geometry: RobotGeometry, host: str, port: int, conn) -> None:
 class SceneProcess:
     """``Scene``'s inputs (push_tick, set_planned_path, set_suction, set_camera), url, close."""
 
-    def __init__(self, geometry: RobotGeometry, *, host: str = "127.0.0.1", port: int = 0, max_hz: float = 20.0,
-                 start_timeout_s: float = 60.0):
+    def __init__(
+        self,
+        geometry: RobotGeometry,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        max_hz: float = 20.0,
+        start_timeout_s: float = 60.0,
+    ):
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_scene_main, args=(geometry, host, port, child), name="vertip-scene",
-                                 daemon=True)
+        self._proc = ctx.Process(
+            target=_scene_main, args=(geometry, host, port, child), name="vertip-scene", daemon=True
+        )
         self._proc.start()
         child.close()
         if not self._conn.poll(start_timeout_s):
@@ -89,6 +112,7 @@ class SceneProcess:
 
     # ---- inputs (any thread, non-blocking) -------------------------------------------------
     def push_tick(self, tick: dict[str, Any]) -> None:
+        """Any thread: the newest telemetry tick for the view (older unsent ones are dropped)."""
         with self._lock:
             self._tick = tick
         self._wake.set()
@@ -101,12 +125,15 @@ class SceneProcess:
         self._wake.set()
 
     def set_planned_path(self, points_mm: np.ndarray) -> None:
+        """Show a planned path ((n, 3) mm, RCM)."""
         self._call("planned", np.asarray(points_mm, float))
 
     def set_suction(self, path_mm: np.ndarray, region_mm: np.ndarray | None = None) -> None:
+        """Show a suction path ((n, 3) mm, RCM) and optionally its blood region as points ((m, 3) mm, RCM)."""
         self._call("suction", np.asarray(path_mm, float), None if region_mm is None else np.asarray(region_mm, float))
 
     def set_camera(self, camera_to_rcm: np.ndarray, **kw: Any) -> None:
+        """Show the camera at ``camera_to_rcm`` (4x4, p_rcm = H p_cam)."""
         self._call("camera", np.asarray(camera_to_rcm, float), **kw)
 
     # ---- sender ----------------------------------------------------------------------------
@@ -142,9 +169,11 @@ class SceneProcess:
             return self._conn.recv()[1]
 
     def alive(self) -> bool:
+        """Whether the scene's child process still runs."""
         return self._proc.is_alive()
 
     def close(self) -> None:
+        """Stop the sender thread and the child process (asked, then killed after 5 s)."""
         self._stop = True
         self._wake.set()
         self._thread.join(1.0)

@@ -1,82 +1,161 @@
-"""Simulator only: a blood pool on the work surface, drawn by the sim endoscope and drained by
-the tip while the pump runs (core/suction/pool.py does the physics)."""
+"""Simulator only: the surgical field (core/suction/field.py) drawn by the sim endoscope, with
+the nozzle in it, drained by the true tip while the pump runs, fed by its bleeding sources.
+
+The field is stepped on its own thread (``sim-field``) from the world clock, never on the
+control thread: a control tick only notes the pump state (``on_tick``). The thread ends when
+no tick has arrived for ``IDLE_S`` (the loop stopped) and starts again with the next tick.
+Ground truth (``truth()``) is for grading and the rehearsal panel, never for control.
+"""
+
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
-import cv2
 import numpy as np
 
 from vertip.server.suction_adapter import sim_endoscope_homography
 
+DEFAULT_SCENE = "pool"
+IDLE_S = 3.0
+STEP_S = 0.05
+SETTLE_S = 5.0
 
-class SimPool:
-    def __init__(self, loop: Any, *, centre_mm=(22.0, 12.0), axes_mm=(14.0, 9.0), height_mm: float = 3.0):
-        from vertip.core.suction.pool import pool_from_image_mask
-        from vertip.core.suction.scenes import tissue_background
 
+class SimField:
+    """Simulator only: the surgical field drawn by the sim endoscope and drained by the true tip while the pump runs,
+    stepped on its own thread."""
+
+    def __init__(self, loop: Any, *, scene: str = DEFAULT_SCENE):
         self.loop, self.rig = loop, loop.rig
         cam = self.rig.endoscope
         self.geometry = loop.geometry
         self.hom = sim_endoscope_homography(cam, self.geometry.work_plane_z_mm)
         k = cam.intrinsics
         self.size = (k.width, k.height)
-        mask = np.zeros((k.height, k.width), np.uint8)
-        (cu, cv), = self.hom.to_image(np.array([centre_mm], float))
-        s = float(cam.mm_per_px)
-        cv2.ellipse(mask, (int(cu), int(cv)), (int(axes_mm[0] / s), int(axes_mm[1] / s)), 20, 0, 360, 1, -1)
-        self.pool = pool_from_image_mask(mask > 0, self.hom, cell_mm=0.5, initial_height_mm=height_mm, basin_mm=1.0)
-        self.initial = self.pool
-        self.bg = tissue_background(3, self.size)
         self.lock = threading.Lock()
-        self._last_t: float | None = None
+        self._pump = False
+        self._pump_off_wall: float | None = time.monotonic() - 1e3
+        self._last_tick_wall = 0.0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.step_cpu_s: list[float] = []
+        self.reset(scene)
         cam.overlay = self._overlay
 
+    # ---- scene -----------------------------------------------------------------------------
+    def reset(self, scene: str = DEFAULT_SCENE) -> dict[str, Any]:
+        """Refill the field with a named scene (InvalidInputError for an unknown name)."""
+        from vertip.core.suction.field_scenes import FieldRenderer, make_field_scene
+
+        field = make_field_scene(scene)
+        renderer = FieldRenderer(field, self.hom, self.size)
+        with self.lock:
+            self.scene, self.field, self.renderer = scene, field, renderer
+            self._t_last: float | None = None
+        return self.truth()
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth of the simulated field (grading / rehearsal only)."""
+        with self.lock:
+            f = self.field
+        return {
+            "scene": self.scene,
+            "t_s": round(f.t_s, 3),
+            "volume_ml": round(f.volume_mm3 / 1000, 4),
+            "initial_ml": round(f.initial_mm3 / 1000, 4),
+            "inflow_ml": round(f.inflow_mm3 / 1000, 4),
+            "removed_ml": round(f.removed_mm3 / 1000, 4),
+            "removed_fraction": round(f.removed_fraction, 4),
+            "sources": [
+                {"x_mm": s.x_mm, "y_mm": s.y_mm, "rate_ml_min": s.rate_ml_min, "pulse_hz": s.pulse_hz}
+                for s in f.sources
+            ],
+        }
+
+    # ---- drawing (endoscope thread) --------------------------------------------------------
     def _overlay(self, rgb: np.ndarray, tip_mm: np.ndarray, now: float) -> None:
-        from vertip.core.suction.pool import render_top_view
-
         with self.lock:
-            pool = self.pool
-        rgb[:] = render_top_view(pool, self.hom, self.size, background=self.bg)
+            depth, renderer = self.field.depth_mm, self.renderer
+        rgb[:] = renderer.render(depth, np.asarray(tip_mm, float))
 
-    def refill(self) -> None:
-        with self.lock:
-            self.pool = self.initial
-
+    # ---- physics ---------------------------------------------------------------------------
     def on_tick(self, tick: dict[str, Any]) -> None:
-        """Device thread: drain with the true tip while the pump runs."""
-        from vertip.core.suction.pool import step_pool
+        """Control thread: note the pump; make sure the field thread runs. O(1)."""
+        self._pump = bool(tick.get("pump_on"))
+        self._last_tick_wall = time.monotonic()
+        if self._thread is None or not self._thread.is_alive():
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="sim-field", daemon=True)
+            self._thread.start()
 
-        t = tick["t_s"]
-        dt = 0.0 if self._last_t is None else t - self._last_t
-        self._last_t = t
-        if dt <= 0 or not tick.get("pump_on"):
+    def step(self, now_s: float) -> None:
+        """Advance the field to world time ``now_s`` with the true tip (public for tests)."""
+        from vertip.core.suction.field import step_field
+
+        with self.lock:
+            t_last, field = self._t_last, self.field
+        self._t_last = now_s
+        if t_last is None or now_s <= t_last:
             return
         tip = np.asarray(self.rig.ground_truth()["tip_mm"], float)
+        c0 = time.thread_time()
+        new = step_field(
+            field,
+            dt_s=min(now_s - t_last, 0.25),
+            tip_mm=tip,
+            pump_on=self._pump,
+            work_plane_z_mm=self.geometry.work_plane_z_mm,
+            footprint_mm=self.geometry.suction_channel_mm,
+        )
+        self.step_cpu_s = (self.step_cpu_s + [time.thread_time() - c0])[-200:]
         with self.lock:
-            self.pool = step_pool(self.pool, tip_mm=tip, dt_s=dt, work_plane_z_mm=self.geometry.work_plane_z_mm,
-                                  suction_on=True)
-            p = self.pool
-        run = self.loop.run
-        if run is not None and run.spec.kind == "suction":
-            run.extra.update(fraction_removed=round(p.fraction_removed, 4),
-                             fraction_in_band=None if not np.isfinite(p.fraction_in_band) else round(p.fraction_in_band, 4),
-                             immersion_mm=None if not np.isfinite(p.last_immersion_mm) else round(p.last_immersion_mm, 3),
-                             volume_mm3=round(p.volume_mm3, 2))
+            if self.field is field:  # a reset meanwhile wins
+                self.field = new
+
+    def _busy(self) -> bool:
+        """A still field with no pump and no bleeding needs no stepping (spares the GIL for the
+        control thread and the cameras); it settles for SETTLE_S after the pump stops."""
+        if self._pump:
+            self._pump_off_wall = None
+            return True
+        if self.field.sources:
+            return True
+        if self._pump_off_wall is None:
+            self._pump_off_wall = time.monotonic()
+        return time.monotonic() - self._pump_off_wall < SETTLE_S
+
+    def _run(self) -> None:
+        world = self.rig.world
+        while not self._stop.is_set() and time.monotonic() - self._last_tick_wall < IDLE_S:
+            if self._busy():
+                self.step(world.now())
+            else:
+                self._t_last = world.now()  # resume from now, not with one long step
+            self._stop.wait(STEP_S)
+
+    def close(self) -> None:
+        """Ask the field thread to stop."""
+        self._stop.set()
 
 
-def attach_sim_pool(loop: Any) -> "SimPool | None":
-    """On a simulated rig with an endoscope: the pool, drawn by it and drained on every tick.
+def attach_sim_pool(loop: Any) -> SimField | None:
+    """On a simulated rig with an endoscope: the field, drawn by it and stepped beside the loop.
     Elsewhere (hardware, stand-in rigs) None; a failure is logged as an event, not raised."""
     rig = loop.rig
-    if rig.mode != "sim" or getattr(rig, "endoscope", None) is None or not hasattr(rig, "ground_truth") \
-            or not hasattr(rig.endoscope, "mm_per_px"):
+    if (
+        rig.mode != "sim"
+        or getattr(rig, "endoscope", None) is None
+        or not hasattr(rig, "ground_truth")
+        or not hasattr(rig.endoscope, "mm_per_px")
+        or getattr(rig, "world", None) is None
+    ):
         return None
     try:
-        pool = SimPool(loop)
+        field = SimField(loop)
     except Exception as exc:
-        loop.events.append({"t_s": 0.0, "level": "warning", "kind": "pool", "message": f"no sim pool: {exc}"})
+        loop.events.append({"t_s": 0.0, "level": "warning", "kind": "pool", "message": f"no sim field: {exc}"})
         return None
-    loop.tick_listeners.append(pool.on_tick)
-    return pool
+    loop.tick_listeners.append(field.on_tick)
+    return field

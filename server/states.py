@@ -3,6 +3,7 @@
 No I/O here: ``check(state, request)`` says whether a request is legal and where it leads, so
 the table is unit-testable and the HTTP layer can answer 409 with the states that would allow it.
 """
+
 from __future__ import annotations
 
 import enum
@@ -10,6 +11,8 @@ from dataclasses import dataclass
 
 
 class State(str, enum.Enum):
+    """Console states; ``TRANSITIONS`` says which requests move between them."""
+
     DISABLED = "DISABLED"
     ENABLED = "ENABLED"
     HOMING = "HOMING"
@@ -20,6 +23,8 @@ class State(str, enum.Enum):
 
 
 class Request(str, enum.Enum):
+    """What clients (and the loop itself, for the internal ones) ask of the state machine."""
+
     ENABLE = "enable"
     DISABLE = "disable"
     HOME = "home"
@@ -32,6 +37,7 @@ class Request(str, enum.Enum):
     ABORT = "abort"
     JOG = "jog"
     FAULT = "fault"  # internal: any driver/tracker/estimator fault
+    REBOOT = "reboot"  # servo reboot (Dynamixel instruction): clears a hardware error, torque off
 
 
 S, R = State, Request
@@ -59,6 +65,8 @@ TRANSITIONS: dict[tuple[State, Request], State] = {
     (S.DISABLED, R.ABORT): S.DISABLED,
     (S.FAULT, R.ABORT): S.FAULT,
     (S.FAULT, R.RESET): S.ENABLED,  # re-home before READY: the pose may have been disturbed
+    (S.FAULT, R.REBOOT): S.FAULT,  # a rebooted servo has no torque: reset, then home
+    (S.DISABLED, R.REBOOT): S.DISABLED,
 }
 for _s in State:
     TRANSITIONS[(_s, R.FAULT)] = S.FAULT
@@ -66,6 +74,8 @@ for _s in State:
 
 @dataclass(frozen=True)
 class Verdict:
+    """Whether a request is legal now, the state it leads to, and the states where it would be."""
+
     ok: bool
     next_state: State | None
     needed: tuple[State, ...]  # states in which the request would be legal
@@ -73,6 +83,7 @@ class Verdict:
 
 
 def allowed_from(request: Request) -> tuple[State, ...]:
+    """The states from which ``request`` is legal."""
     return tuple(s for s in State if (s, request) in TRANSITIONS)
 
 
@@ -84,5 +95,4 @@ def check(state: State, request: Request) -> Verdict:
     if nxt is not None:
         return Verdict(True, nxt, needed, "")
     names = ", ".join(s.value for s in needed)
-    return Verdict(False, None, needed,
-                   f"cannot {request.value} while {state.value}; allowed in: {names}")
+    return Verdict(False, None, needed, f"cannot {request.value} while {state.value}; allowed in: {names}")

@@ -1,4 +1,5 @@
 """Adapts vertip.core.suction (planning, level following) to the console's runs and JSON."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -22,9 +23,12 @@ def sim_endoscope_homography(endoscope: Any, work_plane_z_mm: float):
 
 
 def make_plan(geometry: RobotGeometry, image: dict[str, Any], body: Any) -> dict[str, Any]:
+    """Plan suction on a stored image from a PlanRequest-like ``body`` (seed or polygon in image px; path in the RCM
+    frame, mm, when the image is calibrated). Raises InvalidInputError for both a seed and a polygon, or a grid outside
+    1..400."""
     from vertip.core.suction import Polygon, Seed, plan_suction
 
-    region = None
+    region: Any = None  # a Seed or a Polygon
     if body.seed_px is not None and body.polygon_px is not None:
         raise InvalidInputError("give seed_px or polygon_px, not both")
     if body.seed_px is not None:
@@ -39,17 +43,33 @@ def make_plan(geometry: RobotGeometry, image: dict[str, Any], body: Any) -> dict
         kw["grid"] = tuple(int(g) for g in body.grid)
     if body.speed_mm_s is not None:
         kw["max_tip_speed_mm_s"] = float(body.speed_mm_s)
-    plan = plan_suction(image["rgb"], region=region, homography=hom, geometry=geometry,
-                        method="paper" if body.method == "paper" else "robust",
-                        allow_uncalibrated=hom is None, initial_height_mm=INITIAL_HEIGHT_MM,
-                        flow_ml_min=float(body.flow_ml_min), depth_mm=float(body.depth_mm), **kw)
+    plan = plan_suction(
+        image["rgb"],
+        region=region,
+        homography=hom,
+        geometry=geometry,
+        method="paper" if body.method == "paper" else "robust",
+        allow_uncalibrated=hom is None,
+        initial_height_mm=INITIAL_HEIGHT_MM,
+        flow_ml_min=float(body.flow_ml_min),
+        depth_mm=float(body.depth_mm),
+        **kw,
+    )
     d = plan.to_dict()
     warnings = list(d.get("warnings", []))
     if hom is None:
-        warnings.append("image is not calibrated to the work surface: pixel preview only; "
-                        "POST /api/suction/calibration with >= 4 points before starting suction")
-    d.update(area_mm2=plan.region_area_mm2, est_time_s=plan.estimated_time_s, warnings=warnings,
-             mask=np.asarray(plan.mask), _plan=plan, _request=body)
+        warnings.append(
+            "image is not calibrated to the work surface: pixel preview only; "
+            "POST /api/suction/calibration with >= 4 points before starting suction"
+        )
+    d.update(
+        area_mm2=plan.region_area_mm2,
+        est_time_s=plan.estimated_time_s,
+        warnings=warnings,
+        mask=np.asarray(plan.mask),
+        _plan=plan,
+        _request=body,
+    )
     if plan.path_rcm_mm is not None:
         xy = np.asarray(plan.path_rcm_mm)[:, :2]
         d["region_rcm_mm"] = None
@@ -87,9 +107,33 @@ def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any
     if len(path) < 2:
         raise InvalidInputError("the suction path has fewer than 2 distinct points; pick a larger region")
     req = plan_d["_request"]
-    return RunSpec(kind="suction", name="suction", t_s=t, points_mm=path, duration_s=float(t[-1]), trials=1,
-                   loop="closed", origin=body.origin, client_id=client_id, pump=True, pump_schedule=sucking,
-                   meta={"plan": {k: plan_d.get(k) for k in ("plan_id", "image_id", "area_mm2", "coverage",
-                                                             "reachable_fraction", "path_length_mm", "est_time_s")},
-                         "flow_ml_min": float(req.flow_ml_min), "depth_mm": float(req.depth_mm),
-                         "stop_when_cleared": getattr(body, "stop_when_cleared", None)})
+    return RunSpec(
+        kind="suction",
+        name="suction",
+        t_s=t,
+        points_mm=path,
+        duration_s=float(t[-1]),
+        trials=1,
+        loop="closed",
+        origin=body.origin,
+        client_id=client_id,
+        pump=True,
+        pump_schedule=sucking,
+        meta={
+            "plan": {
+                k: plan_d.get(k)
+                for k in (
+                    "plan_id",
+                    "image_id",
+                    "area_mm2",
+                    "coverage",
+                    "reachable_fraction",
+                    "path_length_mm",
+                    "est_time_s",
+                )
+            },
+            "flow_ml_min": float(req.flow_ml_min),
+            "depth_mm": float(req.depth_mm),
+            "stop_when_cleared": getattr(body, "stop_when_cleared", None),
+        },
+    )

@@ -4,6 +4,7 @@ The "plant" follows commanded cables/slide exactly (first-order lag); the "track
 marker positions from forward kinematics of the true state; fault switches mimic the
 simulator's (servo lost, serial timeout, camera stopped, marker occluded).
 """
+
 from __future__ import annotations
 
 import threading
@@ -73,8 +74,12 @@ class FakeActuators:
     def __init__(self, w: World):
         self.w, self.n_channels = w, w.g.n_cables
 
-    def open(self): self.w.log.append(("act.open",))
-    def close(self): self.w.log.append(("act.close",)); self.w.torque = False
+    def open(self):
+        self.w.log.append(("act.open",))
+
+    def close(self):
+        self.w.log.append(("act.close",))
+        self.w.torque = False
 
     def set_torque(self, on):
         self.w.check()
@@ -95,10 +100,15 @@ class FakeActuators:
         with self.w.lock:
             self.w.check()
             n = self.n_channels
-            return CableReading(t_s=time.monotonic(), position_mm=self.w.q.copy(), velocity_mm_s=np.zeros(n),
-                                current_ma=np.zeros(n), temperature_c=np.full(n, 30.0),
-                                hardware_error=tuple([32 if self.w.faults.hw_error else 0] + [0] * (n - 1)),
-                                torque_on=self.w.torque)
+            return CableReading(
+                t_s=time.monotonic(),
+                position_mm=self.w.q.copy(),
+                velocity_mm_s=np.zeros(n),
+                current_ma=np.zeros(n),
+                temperature_c=np.full(n, 30.0),
+                hardware_error=tuple([32 if self.w.faults.hw_error else 0] + [0] * (n - 1)),
+                torque_on=self.w.torque,
+            )
 
 
 class FakeSlide:
@@ -106,8 +116,11 @@ class FakeSlide:
         self.w = w
         self.travel_mm = (w.g.slide_min_mm, w.g.slide_max_mm)
 
-    def open(self): pass
-    def close(self): pass
+    def open(self):
+        pass
+
+    def close(self):
+        pass
 
     def home(self):
         with self.w.lock:
@@ -133,17 +146,30 @@ class FakeSlide:
         with self.w.lock:
             self.w.check()
             self.w.advance()
-            status = "homing" if self.w.homing else ("hold" if self.w.hold else
-                     ("moving" if abs(self.w.h - self.w.h_target) > 1e-6 else "idle"))
+            status = (
+                "homing"
+                if self.w.homing
+                else ("hold" if self.w.hold else ("moving" if abs(self.w.h - self.w.h_target) > 1e-6 else "idle"))
+            )
             return SlideState(t_s=time.monotonic(), position_mm=self.w.h, status=status, homed=self.w.homed)
 
 
 class FakePump:
-    def __init__(self, w: World): self.w = w
-    def open(self): pass
-    def close(self): self.w.pump = False
-    def set(self, on): self.w.pump = bool(on); self.w.log.append(("pump", bool(on)))
-    def is_on(self): return self.w.pump
+    def __init__(self, w: World):
+        self.w = w
+
+    def open(self):
+        pass
+
+    def close(self):
+        self.w.pump = False
+
+    def set(self, on):
+        self.w.pump = bool(on)
+        self.w.log.append(("pump", bool(on)))
+
+    def is_on(self):
+        return self.w.pump
 
 
 class FakeCamera:
@@ -153,8 +179,11 @@ class FakeCamera:
         self.w, self.fps, self.seq, self.t0 = w, fps, 0, time.monotonic()
         self._img = np.zeros((4, 4, 3), np.uint8)
 
-    def open(self): pass
-    def close(self): pass
+    def open(self):
+        pass
+
+    def close(self):
+        pass
 
     def latest(self):
         if self.w.faults.camera_stopped:
@@ -164,7 +193,8 @@ class FakeCamera:
 
 
 class FakeTracker:
-    def __init__(self, w: World): self.w = w
+    def __init__(self, w: World):
+        self.w = w
 
     def track(self, frame):
         with self.w.lock:
@@ -188,8 +218,14 @@ class FakeEstimator:
         valid = all(n in self.last for n in names)
         tips = np.array([self.last.get(n, np.zeros(3)) for n in names])
         ages = {n: now_s - self.seen.get(n, -1e9) for n in names}
-        return TipState(t_s=now_s, seg_tips_mm=tips, seg_tip_vel_mm_s=np.zeros((2, 3)), tip_angle_deg=0.1,
-                        marker_age_s=ages, valid=valid)
+        return TipState(
+            t_s=now_s,
+            seg_tips_mm=tips,
+            seg_tip_vel_mm_s=np.zeros((2, 3)),
+            tip_angle_deg=0.1,
+            marker_age_s=ages,
+            valid=valid,
+        )
 
 
 @dataclass
@@ -211,7 +247,7 @@ class FakeController:
         self.resets += 1
 
     def update(self, ref, vel, state, now_s, dt_s):
-        ik = ik_vertical(self.g, np.asarray(ref, float))
+        ik = ik_vertical(self.g, np.asarray(ref, float), project=True)
         psi = np.asarray(ik.psi_rad, float)
         q = cables_from_config(self.g, psi)
         if self.nan_next:
@@ -231,40 +267,74 @@ def make_fake(geometry: RobotGeometry = DEFAULT_GEOMETRY):
         controllers.append(c)
         return c
 
-    pipe = Pipeline(tracker=FakeTracker(w), estimator=FakeEstimator(geometry), make_controller=make_controller,
-                    camera_to_rcm=np.eye(4))
+    pipe = Pipeline(
+        tracker=FakeTracker(w),
+        estimator=FakeEstimator(geometry),
+        make_controller=make_controller,
+        camera_to_rcm=np.eye(4),
+    )
     pipe.controllers = controllers
     return rig, pipe, w
 
 
 # ---- harness: a lifespan-run app with an httpx client -------------------------------------
-import asyncio as _asyncio
-import contextlib as _contextlib
+import asyncio as _asyncio  # noqa: E402
+import contextlib as _contextlib  # noqa: E402
 
 TOKEN = "test-token-123"
 
 
 @_contextlib.asynccontextmanager
-async def running_app(tmp_path, **overrides):
+async def _heartbeating(client, enabled: bool, client_id: str = "anonymous"):
+    """Like the project's own clients: renew the lease while connected (the dead-man watches it)."""
+    from vertip.server.auth import ANON
+
+    async def beat():
+        while True:
+            try:
+                await client.post("/api/control/heartbeat", json={"client_id": ANON})
+            except Exception:
+                pass
+            await _asyncio.sleep(0.2)
+
+    task = _asyncio.ensure_future(beat()) if enabled else None
+    try:
+        yield client
+    finally:
+        if task is not None:
+            task.cancel()
+
+
+@_contextlib.asynccontextmanager
+async def running_app(tmp_path, heartbeat: bool = True, **overrides):
     import httpx
 
     from vertip.server.app import create_app
     from vertip.server.config import ServerConfig
 
     rig, pipe, world = make_fake()
-    kw = dict(rate_hz=100.0, viser=False, recordings_dir=tmp_path / "rec", token=TOKEN, approach_speed_mm_s=200.0,
-              camera_stale_s=0.3, planner_process=False)
+    kw = dict(
+        rate_hz=100.0,
+        viser=False,
+        recordings_dir=tmp_path / "rec",
+        token=TOKEN,
+        approach_speed_mm_s=200.0,
+        camera_stale_s=0.3,
+        planner_process=False,
+    )
     kw.update(overrides)
     app = create_app(ServerConfig(**kw), rig=rig, pipeline=pipe)
     async with app.router.lifespan_context(app):
-        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test",
-                                     headers={"Authorization": f"Bearer {TOKEN}"}) as client:
+        async with httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=app), base_url="http://test", headers={"Authorization": f"Bearer {TOKEN}"}
+        ) as client:
             client.app, client.world, client.pipe = app, world, pipe
-            yield client
+            async with _heartbeating(client, heartbeat):
+                yield client
 
 
 @_contextlib.asynccontextmanager
-async def running_sim_app(tmp_path, **overrides):
+async def running_sim_app(tmp_path, heartbeat: bool = True, **overrides):
     """The same harness on the real default simulator (make_sim_rig, `paper` plant) at 20 Hz."""
     import httpx
 
@@ -275,10 +345,15 @@ async def running_sim_app(tmp_path, **overrides):
     kw.update(overrides)
     app = create_app(ServerConfig(**kw))
     async with app.router.lifespan_context(app):
-        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t",
-                                     headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as client:
+        async with httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=app),
+            base_url="http://t",
+            headers={"Authorization": f"Bearer {TOKEN}"},
+            timeout=30,
+        ) as client:
             client.app = app
-            yield client
+            async with _heartbeating(client, heartbeat):
+                yield client
 
 
 async def wait_state(client, state, timeout_s=5.0):

@@ -1,22 +1,35 @@
 """Improved law's cable inverse (friction play + pretension slack): it helps on a body that has
 them, stays bounded, leaves a still body alone, and never touches the paper law."""
+
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from vertip.core.config import DEFAULT_GEOMETRY as G
 from vertip.core.control import ControllerConfig, TipController
-from vertip.core.errors import InvalidInputError
+from vertip.core.errors import ConfigError
 from vertip.core.kinematics import cables_from_config
 from vertip.core.plant import PcPlant, PlantParams
 from vertip.core.types import MARKERS, TipState
 
 PLAY = PlantParams(hysteresis_mm=0.12, slack_mm=0.10, lag_s=0.12, quantise=False)
+# the default law carries no plant constants: what `vertip calibrate dynamics` gives for PLAY
+# (core/identification.controller_setup: lag, 0.85 x play, 0.8 x slack)
+IDENTIFIED = ControllerConfig(model_lag_s=0.12, cable_backlash_mm=0.10, cable_slack_mm=0.08)
 
 
 def _state(plant, t):
     s = plant.state
-    return TipState(t_s=t, seg_tips_mm=s.seg_tips_mm.copy(), seg_tip_vel_mm_s=np.zeros((2, 3)), tip_angle_deg=0.0,
-                    marker_age_s={m: 0.0 for m in MARKERS}, valid=True, tip_direction=s.tip_rotation[:, 2].copy())
+    return TipState(
+        t_s=t,
+        seg_tips_mm=s.seg_tips_mm.copy(),
+        seg_tip_vel_mm_s=np.zeros((2, 3)),
+        tip_angle_deg=0.0,
+        marker_age_s={m: 0.0 for m in MARKERS},
+        valid=True,
+        tip_direction=s.tip_rotation[:, 2].copy(),
+    )
 
 
 def _circle_rmse(cfg: ControllerConfig, params: PlantParams = PLAY) -> tuple[float, float, list]:
@@ -43,8 +56,8 @@ def _circle_rmse(cfg: ControllerConfig, params: PlantParams = PLAY) -> tuple[flo
 
 
 def test_cable_inverse_reduces_tracking_error_on_a_body_with_play_and_slack():
-    on, th_on, cmds = _circle_rmse(ControllerConfig())
-    off, th_off, _ = _circle_rmse(ControllerConfig(cable_backlash_mm=0.0, cable_slack_mm=0.0))
+    on, th_on, cmds = _circle_rmse(IDENTIFIED)
+    off, th_off, _ = _circle_rmse(replace(IDENTIFIED, cable_backlash_mm=0.0, cable_slack_mm=0.0))
     assert on < 0.75 * off
     assert th_on < th_off + 0.05
     for c in cmds:
@@ -55,7 +68,7 @@ def test_cable_inverse_reduces_tracking_error_on_a_body_with_play_and_slack():
 
 def test_cable_inverse_leaves_a_still_reference_without_play_offset():
     plant = PcPlant(G, PlantParams(quantise=False))
-    ctrl = TipController(G, ControllerConfig())
+    ctrl = TipController(G, IDENTIFIED)
     ctrl.reset(np.zeros(4), 20.0)
     plant.reset(np.zeros(6), 20.0)
     for k in range(60):
@@ -79,7 +92,7 @@ def test_paper_law_and_open_mode_send_the_planned_cables():
 
 
 def test_cable_inverse_config_is_validated():
-    with pytest.raises(InvalidInputError):
+    with pytest.raises(ConfigError):
         ControllerConfig(cable_backlash_mm=-0.1)
-    with pytest.raises(InvalidInputError):
+    with pytest.raises(ConfigError):
         ControllerConfig(slack_smoothing_mm=0.0)

@@ -1,10 +1,10 @@
 """The scalar two-segment FK (core/fastkin.py; controller and sim plant) equals kinematics.forward."""
+
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from vertip.core.config import DEFAULT_GEOMETRY as G
 from vertip.core.control import u_to_psi
@@ -33,8 +33,16 @@ def test_matches_forward(u, h):
     _check(u, h)
 
 
-@pytest.mark.parametrize("u", [(0.0, 0.0, 0.0, 0.0), (1e-12, 0.0, 0.0, -1e-12), (-0.0, 0.0, 0.3, 0.0),
-                               (0.0, 1e-9, 2.0, -1.0), (0.5, -0.5, 0.0, 0.0)])
+@pytest.mark.parametrize(
+    "u",
+    [
+        (0.0, 0.0, 0.0, 0.0),
+        (1e-12, 0.0, 0.0, -1e-12),
+        (-0.0, 0.0, 0.3, 0.0),
+        (0.0, 1e-9, 2.0, -1.0),
+        (0.5, -0.5, 0.0, 0.0),
+    ],
+)
 def test_straight_and_nearly_straight_segments(u):
     _check(u, 5.0)
 

@@ -1,4 +1,5 @@
 """The `vertip` console script and the single import namespace."""
+
 import json
 import subprocess
 import sys
@@ -11,20 +12,42 @@ from vertip.core.kinematics import forward
 
 
 def _vertip(*args, cwd="/"):
-    return subprocess.run([sys.executable, "-m", "vertip.server.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "vertip.server.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=120
+    )
 
 
 def test_no_bare_packages_installed():
-    out = subprocess.run([sys.executable, "-c",
-                          "import importlib.util as u; print([m for m in ('core','server','drivers','web') if u.find_spec(m)])"],
-                         capture_output=True, text=True, cwd="/", timeout=60)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import importlib.util as u; print([m for m in ('core','server','drivers','web') if u.find_spec(m)])",
+        ],
+        capture_output=True,
+        text=True,
+        cwd="/",
+        timeout=60,
+    )
     assert out.stdout.strip() == "[]"
 
 
 def test_kin_fk_json_matches_library():
-    r = _vertip("kin", "fk", "--theta1", "0.5", "--phi1", "0.3", "--theta2", "0.5", "--phi2", "-2.8415926535897931",
-                "--h", "10", "--json")
+    r = _vertip(
+        "kin",
+        "fk",
+        "--theta1",
+        "0.5",
+        "--phi1",
+        "0.3",
+        "--theta2",
+        "0.5",
+        "--phi2",
+        "-2.8415926535897931",
+        "--h",
+        "10",
+        "--json",
+    )
     assert r.returncode == 0, r.stderr
     data = json.loads(r.stdout)
     pose = forward(RobotGeometry(), [0.5, 0.3, 0.5, 0.3 - np.pi], 10.0)

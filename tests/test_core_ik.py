@@ -1,4 +1,5 @@
 """Verticalised IK: exactness, workspace, projection reports, Algorithm 1 reference."""
+
 import math
 
 import numpy as np
@@ -27,7 +28,7 @@ def test_default_workspace_radius_is_closed_form():
 @given(st.floats(0, 1.57), st.floats(-math.pi, math.pi), st.floats(0, 80))
 def test_fk_of_ik_is_exact_and_vertical(theta, phi1, h):
     target = forward(G, vertical_psi(theta, phi1), h).tip_mm
-    r = ik_vertical(G, target)
+    r = ik_vertical(G, target, project=False)
     assert bool(r.reachable)
     pose = forward(G, r.psi_rad, r.h_mm)
     assert np.linalg.norm(pose.tip_mm - target) < 1e-9
@@ -38,7 +39,7 @@ def test_fk_of_ik_is_exact_and_vertical(theta, phi1, h):
 
 
 def test_strategy_24_25_holds_including_phi_zero():
-    r = ik_vertical(G, [[20.0, 0.0, 170.0], [0.0, 20.0, 170.0], [-20.0, 0.0, 170.0]])
+    r = ik_vertical(G, [[20.0, 0.0, 170.0], [0.0, 20.0, 170.0], [-20.0, 0.0, 170.0]], project=False)
     th1, ph1, th2, ph2 = r.psi_rad.T
     assert np.allclose(th1, th2)
     assert np.allclose(np.cos(ph2 - ph1), -1.0)  # opposite bending planes, also at phi1 = 0
@@ -49,23 +50,35 @@ def test_strategy_24_25_holds_including_phi_zero():
 def test_unequal_segments_stay_vertical_and_exact():
     g = G.replace(segment_lengths_mm=(60.0, 35.0))
     target = np.array([[25.0, -10.0, 170.0], [0.0, 0.0, 150.0]])
-    r = ik_vertical(g, target)
+    r = ik_vertical(g, target, project=False)
     pose = forward(g, r.psi_rad, r.h_mm)
     assert np.allclose(pose.tip_mm, target, atol=1e-9)
     assert np.allclose(pose.tip_rotation, np.eye(3), atol=1e-12)
 
 
-def test_unreachable_targets_are_projected_and_reported():
+def test_unreachable_targets_are_projected_and_reported_when_asked():
     targets = np.array([[10.0, 0.0, 170.0], [80.0, 0.0, 170.0], [0.0, 0.0, 100.0]])
-    r = ik_vertical(G, targets)
+    r = ik_vertical(G, targets, project=True)
     assert r.reachable.tolist() == [True, False, False]
     assert r.projection_mm[1] == pytest.approx(80 - 63.662, abs=1e-3)
     assert r.projection_mm[2] == pytest.approx(50.0, abs=1e-3)  # nearest: h = 0 with no bend
     rep = r.report()
     assert rep["n_unreachable"] == 2 and rep["unreachable_indices"] == [1, 2]
     assert np.allclose(forward(G, r.psi_rad, r.h_mm).tip_mm, r.tip_mm, atol=1e-9)  # projected tips are real
-    with pytest.raises(UnreachableError, match="index"):
-        ik_vertical(G, targets, project=False)
+
+
+def test_unreachable_targets_are_refused_by_default_naming_each_point():
+    targets = np.array([[10.0, 0.0, 170.0], [80.0, 0.0, 170.0], [0.0, 0.0, 100.0]])
+    with pytest.raises(UnreachableError) as info:
+        ik_vertical(G, targets)
+    err = info.value
+    assert err.indices == ((1,), (2,))
+    assert err.points_mm == ((80.0, 0.0, 170.0), (0.0, 0.0, 100.0))
+    msg = str(err)
+    assert "2 target(s)" in msg and "project=True" in msg
+    assert "#1 (80.0, 0.0, 170.0) mm: radius 80.00 mm > 63.66 mm" in msg
+    assert "#2 (0.0, 0.0, 100.0) mm: needs slide h -50.00 mm outside [0.0, 80.0] mm" in msg
+    assert bool(ik_vertical(G, targets[:1]).reachable)  # a reachable target is solved as before
 
 
 @pytest.mark.parametrize("bad, msg", [([1.0, 2.0], "shape"), ([np.nan, 0.0, 170.0], "NaN")])

@@ -1,4 +1,5 @@
 """PCC kinematics: round trips, derivatives against finite differences, paper special cases."""
+
 import math
 
 import numpy as np
@@ -69,7 +70,10 @@ def test_rotation_is_so3_and_tangent_matches_arc(psi):
     # the arc's tangent at its tip is d p / d s: the third column
     t = K.segment_position_jacobian(50.0, psi[0], psi[1])[:, 0]
     if psi[0] > 1e-3:
-        ds = (K.segment_position(50.0 * (1 + 1e-7), psi[0] * (1 + 1e-7), psi[1]) - K.segment_position(50.0, psi[0], psi[1])) / (50e-7)
+        ds = (
+            K.segment_position(50.0 * (1 + 1e-7), psi[0] * (1 + 1e-7), psi[1])
+            - K.segment_position(50.0, psi[0], psi[1])
+        ) / (50e-7)
         assert np.allclose(ds, r[:, 2], atol=1e-5)
     assert t.shape == (3,)
 
@@ -152,11 +156,14 @@ def test_transform_is_homogeneous():
     assert pose.base_z_mm == pytest.approx(62.0)
 
 
-@pytest.mark.parametrize("bad, msg", [
-    ([0.1, 0.2, 0.3], "shape"),
-    ([np.nan, 0, 0, 0], "NaN"),
-    ([-0.1, 0, 0, 0], ">= 0"),
-])
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        ([0.1, 0.2, 0.3], "shape"),
+        ([np.nan, 0, 0, 0], "NaN"),
+        ([-0.1, 0, 0, 0], ">= 0"),
+    ],
+)
 def test_bad_psi_rejected_with_message(bad, msg):
     with pytest.raises(InvalidInputError, match=msg):
         K.forward(G, bad)

@@ -1,4 +1,5 @@
 """Trajectory library and metrics."""
+
 import math
 
 import numpy as np
@@ -8,8 +9,14 @@ from vertip.core.config import RobotGeometry
 from vertip.core.errors import InvalidInputError
 from vertip.core.ik import ik_vertical
 from vertip.core.metrics import PAPER_TABLE_I, rmse_table
-from vertip.core.trajectories import (TRAJECTORY_NAMES, make_trajectory, pen_path, resample_constant_speed,
-                                      trajectory_from_csv, trajectory_from_points)
+from vertip.core.trajectories import (
+    TRAJECTORY_NAMES,
+    make_trajectory,
+    pen_path,
+    resample_constant_speed,
+    trajectory_from_csv,
+    trajectory_from_points,
+)
 
 G = RobotGeometry()
 
@@ -18,7 +25,7 @@ G = RobotGeometry()
 def test_every_trajectory_reachable_and_timed(name):
     tr = make_trajectory(name, G, duration_s=20.0, rate_hz=20.0)
     assert len(tr.t_s) == 401 and tr.t_s[-1] == pytest.approx(20.0)
-    assert np.all(ik_vertical(G, tr.points_mm).reachable)
+    assert np.all(ik_vertical(G, tr.points_mm, project=False).reachable)
     assert np.all(np.isfinite(tr.points_mm))
 
 

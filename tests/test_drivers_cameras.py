@@ -1,4 +1,5 @@
 """Cameras: RealSense through a real librealsense software_device, OpenCV through a video file."""
+
 from __future__ import annotations
 
 import time
@@ -69,6 +70,7 @@ def test_realsense_software_device_gives_aligned_depth_in_mm():
 
 def test_opencv_camera_from_a_video_file(tmp_path):
     import cv2
+
     path = tmp_path / "endo.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (80, 60))
     for _ in range(5):

@@ -1,4 +1,5 @@
 """`vertip doctor --hardware FILE [--emulate] [--json]` and `vertip bench drivers` end to end."""
+
 from __future__ import annotations
 
 import argparse
@@ -67,6 +68,7 @@ def test_hardware_rig_runs_a_tick_on_the_emulated_rig():
             assert rig.actuators.read().torque_on
             rig.slide.home()  # GRBL powers up locked: no M8 before homing
             import time
+
             deadline = time.monotonic() + 3.0
             while rig.slide.state().status != "idle" and time.monotonic() < deadline:
                 time.sleep(0.01)
@@ -76,3 +78,52 @@ def test_hardware_rig_runs_a_tick_on_the_emulated_rig():
             for d in reversed(opened):
                 d.close()
         assert not emu.grbl.coolant and not any(s.torque_on for s in emu.bus.servos.values())
+
+
+def test_doctor_scan_finds_six_servos_and_the_grbl_board(capsys):
+    import time
+
+    from vertip.drivers.emulators import DynamixelBusEmulator, GrblEmulator
+
+    with (
+        DynamixelBusEmulator([1, 2, 3, 4, 5, 6], configured=False, baud_bps=1_000_000) as bus,
+        GrblEmulator(baud_bps=115_200, settings={102: 800.0}) as grbl,
+    ):
+        t0 = time.monotonic()
+        rc = main(["doctor", "--scan", "--port", bus.port, "--port", grbl.port, "--bauds", "57600,1000000", "--json"])
+        took = time.monotonic() - t0
+    report = json.loads(capsys.readouterr().out)
+    assert rc == 0 and took < 15
+    assert [(b["port"], b["baud_bps"]) for b in report["buses"]] == [(bus.port, 1_000_000)]  # not at 57600
+    servos = report["buses"][0]["servos"]
+    assert [s["servo_id"] for s in servos] == [1, 2, 3, 4, 5, 6]
+    assert all(s["model"] == "XM430-W350" and s["firmware"] == 48 for s in servos)
+    assert [(g["port"], g["version"]) for g in report["grbl"]] == [(grbl.port, "1.1h")]
+    assert report["grbl"][0]["settings"]["102"] == 800.0
+    snippet = report["snippet"]
+    import tomllib
+
+    from vertip.drivers.hwconfig import parse_hardware_config
+
+    cfg = parse_hardware_config(tomllib.loads(snippet))  # the snippet is a valid hardware file
+    assert cfg.dynamixel.port == bus.port and cfg.dynamixel.baud_bps == 1_000_000
+    assert cfg.dynamixel.servo_ids == (1, 2, 3, 4, 5, 6) and cfg.slide.port == grbl.port
+
+
+def test_doctor_scan_text_when_nothing_answers(tmp_path, capsys):
+    from vertip.drivers.emulators import DynamixelBusEmulator
+
+    with DynamixelBusEmulator([1], baud_bps=57_600) as bus:  # wrong baud only: nothing answers
+        bus.silence(True)
+        rc = main(["doctor", "--scan", "--port", bus.port, "--bauds", "1000000"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "no servo or GRBL board found" in out and bus.port in out
+
+
+def test_doctor_on_a_camera_less_rig(tmp_path, capsys):
+    for kind, summary in (("virtual", "virtual: renders"), ("absent", "absent: the console runs open loop")):
+        p = tmp_path / f"{kind}.toml"
+        p.write_text(EXAMPLE_PATH.read_text().replace('kind = "realsense"', f'kind = "{kind}"'))
+        report = doctor.diagnose(str(p), emulate=True)
+        cam = next(c for c in report["checks"] if c["name"] == "camera")
+        assert report["ok"] and cam["ok"] and cam["summary"].startswith(summary), cam

@@ -1,4 +1,5 @@
 """DynamixelCables over the unmodified dynamixel-sdk against the Protocol 2.0 pty emulator."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,13 +10,19 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from vertip.core.config import DEFAULT_GEOMETRY
 from vertip.core.errors import CommunicationError, DeviceError, InvalidInputError
-from vertip.drivers.dxl_registers import (HandshakeError, HardwareErrorBit, Reg, ServoCommunicationError,
-                                          ServoDeviceError, ServoHardwareError, SetupError)
+from vertip.drivers.dxl_registers import (
+    HandshakeError,
+    HardwareErrorBit,
+    Reg,
+    ServoCommunicationError,
+    ServoDeviceError,
+    ServoHardwareError,
+    SetupError,
+)
 from vertip.drivers.dynamixel import DynamixelCables
 from vertip.drivers.emulators.dxl_bus import DynamixelBusEmulator, ServoModel, crc16, make_packet, stuff, unstuff
 from vertip.drivers.emulators.rig import bus_emulator_for
@@ -62,6 +69,7 @@ def _settle(bus, q, timeout_s=5.0):
 
 def test_protocol_crc_and_stuffing_match_the_sdk():
     import dynamixel_sdk
+
     ph = dynamixel_sdk.PacketHandler(2.0)
     data = bytes([0xFF, 0xFF, 0xFD, 0x00, 0x01, 0x07, 0x00, 0x02, 0x84, 0x00, 0x04, 0x00])
     assert crc16(data) == ph.updateCRC(0, list(data), len(data)) == 0x151D  # e-manual example (read 132)
@@ -191,8 +199,10 @@ def test_tension_limit_and_jam_saturate_at_goal_current(dxl_cfg, emu):
         assert abs(r.position_mm[3]) < 0.1
 
 
-@given(q=st.lists(st.floats(-12, 12), min_size=6, max_size=6),
-       zero=st.lists(st.integers(-500_000, 500_000), min_size=6, max_size=6))
+@given(
+    q=st.lists(st.floats(-12, 12), min_size=6, max_size=6),
+    zero=st.lists(st.integers(-500_000, 500_000), min_size=6, max_size=6),
+)
 @settings(max_examples=50, deadline=None)
 def test_mm_tick_conversion_round_trips_within_half_a_tick(q, zero):
     cfg = load_hardware_config(EXAMPLE_PATH, DEFAULT_GEOMETRY).dynamixel
@@ -204,6 +214,7 @@ def test_mm_tick_conversion_round_trips_within_half_a_tick(q, zero):
 
 
 # ---- faults: each one a typed error within a bound -------------------------------------------
+
 
 def _running(dxl_cfg, emu):
     bus = _bus(dxl_cfg, emu)
@@ -247,18 +258,77 @@ def test_corrupt_crc_is_retried_then_reported(dxl_cfg, emu):
 
 
 @pytest.mark.parametrize("bits", [HardwareErrorBit.OVERLOAD, HardwareErrorBit.OVERHEATING])
-def test_hardware_error_is_read_from_register_70(dxl_cfg, emu, bits):
+def test_hardware_error_is_reported_in_the_reading_and_cleared_by_reboot(dxl_cfg, emu, bits):
+    s4 = emu.servos[4]
+    s4.position_ticks += 2 * 4096  # two turns out: the reboot's lost turn count must be re-zeroed
+    s4.taut_ticks += 2 * 4096
     bus = _running(dxl_cfg, emu)
+    q_before = bus.read().position_mm
     emu.inject_hardware_error(4, int(bits))
-    err = _raises_within(ServoHardwareError, bus.read)
+    reading = bus.read()  # reported, not raised: the loop shows it and faults
+    assert reading.hardware_error == (0, 0, 0, int(bits), 0, 0) and not reading.torque_on
+    err = _raises_within(ServoHardwareError, lambda: bus.read(raise_on_fault=True))
     assert (err.servo_id, err.register, err.code) == (4, Reg.HARDWARE_ERROR_STATUS, int(bits))
-    assert err.reading.hardware_error == (0, 0, 0, int(bits), 0, 0)
-    assert not bus.torque_on
-    reading = bus.read(raise_on_fault=False)
-    assert reading.hardware_error[3] == int(bits)
-    bus.reboot(4)
-    assert bus.read().hardware_error == (0,) * 6
+    with pytest.raises(ServoHardwareError):
+        bus.set_torque(True)  # refused while the error is latched
+    assert bus.reboot([4]) == {4: 0}
+    assert ("reboot", 4, None, b"") in emu.events
+    r = bus.read()
+    assert r.hardware_error == (0,) * 6 and not r.torque_on
+    assert np.allclose(r.position_mm, q_before, atol=0.05)  # whole turns lost by the reboot are re-zeroed
+    bus.set_torque(True)
+    assert all(s.torque_on for s in emu.servos.values())
+    with pytest.raises(InvalidInputError):
+        bus.reboot([42])
     bus.close()
+
+
+def test_reboot_all_and_a_servo_that_stays_silent(dxl_cfg, emu):
+    bus = _running(dxl_cfg, emu)
+    assert bus.reboot() == {sid: 0 for sid in range(1, 7)}
+    assert not any(s.torque_on for s in emu.servos.values())
+    emu.vanish(2)
+    err = _raises_within(ServoCommunicationError, lambda: bus.reboot([2]))
+    assert err.servo_id == 2
+    emu.servos[2].vanished = False
+    bus.close()
+
+
+def test_bus_watchdog_armed_with_torque_stops_a_servo_when_the_host_goes_silent(dxl_cfg, emu):
+    cfg = dataclasses.replace(dxl_cfg, bus_watchdog_ms=200)
+    bus = _running(cfg, emu)
+    assert all(s.table[Reg.BUS_WATCHDOG] == 10 for s in emu.servos.values())  # 10 x 20 ms, armed after torque on
+    arm = [i for i, e in enumerate(emu.events) if e[2] == Reg.BUS_WATCHDOG and e[3] == b"\x0a"]
+    torque = [i for i, e in enumerate(emu.events) if e[2] == Reg.TORQUE_ENABLE and e[3] == b"\x01"]
+    assert min(arm) > max(torque)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.5:  # fed by every tick: never trips
+        bus.write_displacements(np.zeros(6))
+        bus.read()
+        time.sleep(0.03)
+    assert all(s.watchdog_trips == 0 for s in emu.servos.values())
+    bus.write_displacements(np.full(6, -0.3))
+    time.sleep(0.6)  # the host dies mid-move: no packet for 3 periods
+    servo = emu.servos[1]
+    assert servo.table[Reg.BUS_WATCHDOG] == 0xFF and servo.watchdog_trips == 1
+    held = servo.position_ticks
+    assert servo.get(Reg.GOAL_POSITION, 4, signed=True) == round(held)  # stopped where it was
+    bus.write_displacements(np.full(6, -1.0))  # goals are locked: the servo does not follow
+    time.sleep(0.05)
+    assert abs(emu.servos[1].position_ticks - held) < 2
+    err = _raises_within(ServoCommunicationError, lambda: [bus.read() for _ in range(12)])
+    assert err.register == Reg.BUS_WATCHDOG and err.servo_id == 1
+    bus._close_port()  # the dead session never closed: torque is still on on the servos
+    assert servo.torque_on
+    fresh = _bus(cfg, emu)
+    fresh.open()  # the next session clears the watchdog error (and turns torque off first)
+    assert fresh.watchdog_recovered == (1, 2, 3, 4, 5, 6)
+    assert all(s.table[Reg.BUS_WATCHDOG] == 0 and not s.torque_on for s in emu.servos.values())
+    fresh.zero_here()
+    fresh.set_torque(True)
+    fresh.write_displacements(np.full(6, 0.4))
+    _settle(fresh, np.full(6, 0.4))
+    fresh.close()
 
 
 def test_vanished_servo_is_named(dxl_cfg, emu):
@@ -286,6 +356,7 @@ def test_port_disappearing_mid_run(dxl_cfg, emu):
 
 
 # ---- torque off on every exit path -----------------------------------------------------------
+
 
 def test_exception_inside_context_turns_torque_off(dxl_cfg, emu):
     with pytest.raises(RuntimeError, match="controller blew up"):

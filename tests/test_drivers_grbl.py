@@ -1,4 +1,5 @@
 """GrblSlide + GrblPump over pyserial against the GRBL 1.1 pty emulator."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,8 +19,15 @@ BOUND_S = 5.0  # generous: status_timeout_s + command timeout on a loaded CI mac
 
 @pytest.fixture
 def slide_cfg():
-    return dataclasses.replace(load_hardware_config(EXAMPLE_PATH).slide, banner_timeout_s=1.0,
-                               command_timeout_s=1.0, status_timeout_s=1.5, homing_timeout_s=2.0, max_feed_mm_s=200.0)
+    return dataclasses.replace(
+        load_hardware_config(EXAMPLE_PATH).slide,
+        banner_timeout_s=1.0,
+        command_timeout_s=1.0,
+        status_timeout_s=1.5,
+        homing_timeout_s=2.0,
+        max_feed_mm_s=200.0,
+        call_budget_s=0.5,
+    )  # the ok is in before the call returns (CI timing)
 
 
 @pytest.fixture
@@ -137,7 +145,7 @@ def test_soft_limit_alarm_is_typed_and_reset_keeps_home(slide, emu):
     assert st.alarm.startswith("ALARM:2")
     with pytest.raises(GrblAlarm):  # GRBL ignores lines until reset: refused at once, no timeout
         slide.move_to(10.0, 5.0)
-    slide.reset()
+    slide.reset(wait=True)
     st = slide.state()
     assert st.homed and st.status == "idle"  # ALARM:2 keeps machine position
 
@@ -156,7 +164,7 @@ def test_hard_limit_alarm_loses_home_and_blocks_pump(slide, emu):
     with pytest.raises(GrblAlarm):
         pump.set(True)
     assert time.monotonic() - t0 < 0.5
-    slide.reset()
+    slide.reset(wait=True)
     assert slide.state().status == "unhomed"
     pump.close()
 
@@ -201,12 +209,34 @@ def test_pump_on_coolant_output(slide, emu):
     assert not emu.coolant
 
 
+def test_silent_grbl_never_blocks_a_tick_and_goes_stale(slide_cfg, emu):
+    """The loop calls state()/move_to() every tick: a silent GRBL costs at most the call budget."""
+    cfg = dataclasses.replace(slide_cfg, port=emu.port, call_budget_s=0.02, status_timeout_s=0.3, command_timeout_s=0.4)
+    with GrblSlide(cfg) as s:
+        _homed(s)
+        emu.silence(True)
+        worst, ages, raised, t0 = 0.0, [], None, time.monotonic()
+        while time.monotonic() - t0 < 1.0 and raised is None:
+            c0 = time.monotonic()
+            try:
+                ages.append(s.state().age_s)
+                s.move_to(5.0 + len(ages) * 0.1, 5.0)
+            except CommunicationError as exc:
+                raised = exc
+            worst = max(worst, time.monotonic() - c0)
+            time.sleep(0.05)  # a 20 Hz tick
+        assert raised is not None and time.monotonic() - t0 < 0.3 + 0.2  # stale after status_timeout_s
+        assert worst < 0.1, f"a call blocked {worst * 1e3:.0f} ms"
+        assert ages == sorted(ages) and ages[-1] > 0.1  # the age grows while GRBL is silent
+        assert s.link.stats["superseded"] >= 2  # targets behind the unanswered one replaced, not piled up
+
+
 def test_no_reply_and_vanished_port_are_bounded(slide, emu):
     _homed(slide)
     emu.silence(True)
     t0 = time.monotonic()
     with pytest.raises(CommunicationError):
-        slide.move_to(5.0, 5.0)
+        slide.link.command("G4P0")
     with pytest.raises(CommunicationError):
         wait_for(lambda: slide.state() and False, timeout_s=BOUND_S)
     assert time.monotonic() - t0 < BOUND_S
@@ -220,3 +250,81 @@ def test_no_reply_and_vanished_port_are_bounded(slide, emu):
     assert time.monotonic() - t0 < BOUND_S
     slide.close()
     slide.close()
+
+
+@pytest.mark.parametrize("wait_for_message", [True, False])
+def test_reset_right_after_a_limit_alarm(slide_cfg, emu, wait_for_message):
+    """GRBL 1.1h drops a reset sent in the ~500 ms after ALARM:1; the driver waits for
+    "[MSG:Reset to continue]" or, not waiting, retries until a banner answers."""
+    cfg = dataclasses.replace(
+        slide_cfg,
+        port=emu.port,
+        banner_timeout_s=2.0,
+        reset_retry_s=0.3,
+        reset_window_s=1.0 if wait_for_message else 0.0,
+    )
+    with GrblSlide(cfg) as s:
+        pump = s.pump()
+        pump.open()
+        _homed(s)
+        emu.trigger_alarm(1)
+        wait_for(lambda: s.link.alarm == 1)
+        t0 = time.monotonic()
+        s.reset(wait=True)
+        took = time.monotonic() - t0
+        st = s.state()
+        assert st.alarm is None and st.status == "unhomed" and s.link.alarm is None  # ALARM:1 lost position
+        assert took < 1.5
+        if wait_for_message:
+            assert emu.resets_discarded == 0 and s.link.stats["reset_retries"] == 0
+        else:
+            assert emu.resets_discarded >= 1 and s.link.stats["reset_retries"] >= 1
+        _homed(s)
+        pump.set(True)
+        emu.trigger_alarm(2)
+        wait_for(lambda: s.link.alarm == 2)
+        before, t0 = emu.resets, time.monotonic()
+        pump.close()  # alarm-locked: M9 is refused, so close soft-resets inside the window
+        assert emu.resets == before + 1 and time.monotonic() - t0 < 1.5 and not emu.coolant
+
+
+def test_the_emulated_window_really_drops_an_early_reset(slide_cfg, emu):
+    """Without waiting and without retries (the old driver), the reset is lost: no banner."""
+    cfg = dataclasses.replace(slide_cfg, port=emu.port, banner_timeout_s=0.4, reset_retry_s=0.4, reset_window_s=0.0)
+    with GrblSlide(cfg) as s:
+        _homed(s)
+        emu.trigger_alarm(1)
+        wait_for(lambda: s.link.alarm == 1)
+        with pytest.raises(CommunicationError, match="no GRBL banner"):
+            s.reset(wait=True)
+        assert emu.resets_discarded == 1
+
+
+def test_reset_clears_a_homing_error(slide, emu):
+    emu.fail_next_homing(9)
+    slide.home()
+    st = wait_for(lambda: (s := slide.state()).status == "alarm" and s)
+    assert "ALARM:9" in st.alarm
+    slide.reset(wait=True)
+    st = slide.state()
+    assert st.alarm is None and st.status == "unhomed"
+    _homed(slide)
+    assert slide.state().alarm is None
+
+
+def test_reset_returns_within_the_call_budget_and_reports_resetting(slide_cfg, emu):
+    """The control loop calls reset() from a tick: it must not wait out GRBL's 500 ms window."""
+    cfg = dataclasses.replace(slide_cfg, port=emu.port, call_budget_s=0.02)
+    with GrblSlide(cfg) as s:
+        _homed(s)
+        emu.trigger_alarm(1)
+        wait_for(lambda: s.link.alarm == 1)
+        t0 = time.monotonic()
+        s.reset()
+        assert time.monotonic() - t0 < 0.15
+        assert s.state().status == "resetting"
+        with pytest.raises(DeviceError, match="resetting"):
+            s.home()
+        st = wait_for(lambda: (x := s.state()).status != "resetting" and x, timeout_s=2.0)
+        assert st.status == "unhomed" and st.alarm is None and emu.state == "Idle"
+        assert time.monotonic() - t0 > 0.4  # it did wait for "[MSG:Reset to continue]"

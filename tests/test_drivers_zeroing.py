@@ -1,9 +1,10 @@
 """Pretension zeroing on the emulated bus, and the explicit calibration rule."""
+
 from __future__ import annotations
 
 import dataclasses
 import json
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
@@ -13,11 +14,10 @@ from vertip.core.errors import ConfigError, DeviceError, InvalidInputError
 from vertip.drivers.dynamixel import DynamixelCables
 from vertip.drivers.emulators.rig import bus_emulator_for
 from vertip.drivers.hwconfig import EXAMPLE_PATH, load_hardware_config
-from vertip.drivers.zeroing import (Phase, PretensionZeroing, ZeroingParams, apply_calibration,
-                                    load_calibration)
+from vertip.drivers.zeroing import Phase, PretensionZeroing, ZeroingParams, apply_calibration, load_calibration
 
 TAUT_MM = 1.0
-FIXED_NOW = datetime(2026, 1, 2, 3, 4, 5, tzinfo=timezone.utc)
+FIXED_NOW = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
 PARAMS = ZeroingParams(step_mm=0.1, current_threshold_ma=120.0, back_off_mm=0.5, max_pull_mm=6.0)
 
 
@@ -128,8 +128,18 @@ def test_calibration_is_never_restored_silently_and_is_checked(bus, emu, dxl_cfg
 
 def test_calibration_file_is_strict(tmp_path):
     p = tmp_path / "c.json"
-    p.write_text(json.dumps({"servo_ids": [1], "zero_ticks": [0], "direction": [1], "spool_radius_mm": [10.0],
-                             "created_utc": "x", "surprise": 1}))
+    p.write_text(
+        json.dumps(
+            {
+                "servo_ids": [1],
+                "zero_ticks": [0],
+                "direction": [1],
+                "spool_radius_mm": [10.0],
+                "created_utc": "x",
+                "surprise": 1,
+            }
+        )
+    )
     with pytest.raises(ConfigError, match="keys"):
         load_calibration(p)
     p.write_text("{not json")

@@ -1,10 +1,10 @@
 """Console API on a lifespan-run app with the in-process stand-in rig: states, runs, abort, jog, faults."""
+
 import asyncio
 import json
 
 import httpx
 import numpy as np
-
 from fakes import TOKEN, read_closed_recording, ready, running_app, wait_run, wait_state
 
 
@@ -42,6 +42,7 @@ def test_full_sequence_run_pause_resume_and_table(tmp_path):
             ticks = [t["tick"] for t in rec.ticks]
             assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick lost
             assert {e["kind"] for e in rec.events} >= {"pause", "resume", "run_end"}
+
     run(main())
 
 
@@ -61,6 +62,7 @@ def test_illegal_requests_get_409_with_state_and_needed(tmp_path):
             assert (await c.post("/api/enable")).status_code == 409
             assert (await c.post("/api/disable")).json()["state"] == "DISABLED"
             assert c.world.torque is False
+
     run(main())
 
 
@@ -81,6 +83,7 @@ def test_abort_during_run_stops_next_tick_pump_off_pose_held(tmp_path):
             assert list(c.app.state.ctx.loop.abort_ticks) in ([0], [1])  # applied by the next tick at the latest
             rec = read_closed_recording(tmp_path / "rec" / info["recording_id"])
             assert rec.complete and rec.end["status"] == "aborted"
+
     run(main())
 
 
@@ -99,13 +102,19 @@ def test_jog_moves_tip_vertically_and_is_refused_during_run(tmp_path):
             assert abs(s["tip_mm"][2] - (z0 + 5)) < 0.5
             r = await c.post("/api/jog", json={"target_mm": [10, 0, 170]})
             assert r.status_code == 200
-            for bad in ({"delta_mm": [30, 0, 0]}, {"delta_mm": [1, 0, 0], "target_mm": [0, 0, 170]}, {},
-                        {"delta_mm": [1, 0, 0], "speed_mm_s": 100}, {"delta_mm": [1, 0]}):
+            for bad in (
+                {"delta_mm": [30, 0, 0]},
+                {"delta_mm": [1, 0, 0], "target_mm": [0, 0, 170]},
+                {},
+                {"delta_mm": [1, 0, 0], "speed_mm_s": 100},
+                {"delta_mm": [1, 0]},
+            ):
                 assert (await c.post("/api/jog", json=bad)).status_code == 422, bad
             await c.post("/api/runs", json={"name": "oval", "duration_s": 1.0})
             await wait_state(c, "RUNNING")
             r = await c.post("/api/jog", json={"delta_mm": [1, 0, 0]})
             assert r.status_code == 409 and r.json()["state"] == "RUNNING"
+
     run(main())
 
 
@@ -122,10 +131,14 @@ def test_bad_input_is_refused_and_nothing_moves_or_is_recorded(tmp_path):
             assert r.status_code == 422 and r.json()["field"] == "duration_s"
             r = await c.post("/api/runs", json={"name": "nope"})
             assert r.status_code == 422 and r.json()["field"] == "name" and "oval" in r.json()["detail"]
-            for body, field in (({"name": "oval", "trials": 0}, "trials"), ({"name": "oval", "duration_s": -1}, "duration_s"),
-                                ({"name": "oval", "loop": "sideways"}, "loop"), ({"name": "oval", "bogus": 1}, "bogus"),
-                                ({"name": "custom"}, "points_mm"),
-                                ({"name": "custom", "points_mm": [[0, 0, 170], [500, 0, 170]]}, "points_mm")):
+            for body, field in (
+                ({"name": "oval", "trials": 0}, "trials"),
+                ({"name": "oval", "duration_s": -1}, "duration_s"),
+                ({"name": "oval", "loop": "sideways"}, "loop"),
+                ({"name": "oval", "bogus": 1}, "bogus"),
+                ({"name": "custom"}, "points_mm"),
+                ({"name": "custom", "points_mm": [[0, 0, 170], [500, 0, 170]]}, "points_mm"),
+            ):
                 r = await c.post("/api/runs", json=body)
                 assert r.status_code == 422, (body, r.text)
                 assert r.json()["field"] == field, (body, r.json())
@@ -140,6 +153,7 @@ def test_bad_input_is_refused_and_nothing_moves_or_is_recorded(tmp_path):
                 r = await c.get(f"/api/recordings/{bad_id}")
                 assert r.status_code in (404, 422), bad_id
                 assert "root:" not in r.text
+
     run(main())
 
 
@@ -151,12 +165,15 @@ def test_custom_trajectory_preview_and_run(tmp_path):
             pts = [[0, 0, 170], [20, 0, 170], [20, 20, 170]]
             r = await c.post("/api/trajectories/preview", json={"name": "custom", "points_mm": pts, "duration_s": 1})
             assert r.status_code == 200 and r.json()["reachable"] and r.json()["n_points"] > 2
-            r = await c.post("/api/trajectories/preview", json={"name": "custom", "points_mm": [[0, 0, 170], [300, 0, 170]]})
+            r = await c.post(
+                "/api/trajectories/preview", json={"name": "custom", "points_mm": [[0, 0, 170], [300, 0, 170]]}
+            )
             assert r.status_code == 200 and r.json()["reachable"] is False
             await ready(c)
             r = await c.post("/api/runs", json={"name": "custom", "points_mm": pts, "duration_s": 0.5, "loop": "open"})
             info = await wait_run(c, r.json()["run_id"])
             assert info["state"] == "done" and info["loop"] == "open"
+
     run(main())
 
 
@@ -179,7 +196,7 @@ def test_faults_go_to_fault_hold_safe_state_and_need_reset(tmp_path):
             c.world.faults.clear()
             await asyncio.sleep(0.05)
             r = await c.post("/api/reset")
-            assert r.status_code == 200 and r.json()["state"] in ("READY", "ENABLED")
+            assert r.status_code == 200 and r.json()["state"] == "ENABLED"  # reset never skips the re-home
             rec = read_closed_recording(tmp_path / "rec" / info["recording_id"])
             assert rec.complete and rec.end["status"] == "fault"
             assert any(e["kind"] == "fault.device" for e in rec.events)
@@ -190,6 +207,7 @@ def test_faults_go_to_fault_hold_safe_state_and_need_reset(tmp_path):
             c.world.faults.hw_error = True
             s = await wait_state(c, "FAULT")
             assert s["fault"]["kind"] == "servo" and c.world.torque is False
+
     run(main())
 
 
@@ -202,8 +220,9 @@ def test_camera_stop_occlusion_and_nan_command_fault(tmp_path):
             assert s["fault"]["kind"] == "camera"
             c.world.faults.clear()
             await asyncio.sleep(0.05)
-            assert (await c.post("/api/reset")).status_code == 200
-            await wait_state(c, "READY")
+            r = await c.post("/api/reset")
+            assert r.status_code == 200 and r.json()["state"] == "ENABLED"
+            await ready(c)
             await c.post("/api/runs", json={"name": "oval", "duration_s": 3.0})
             await asyncio.sleep(0.2)
             c.world.faults.occluded.add("seg2_tip")
@@ -211,13 +230,15 @@ def test_camera_stop_occlusion_and_nan_command_fault(tmp_path):
             assert s["fault"]["kind"] == "tracking"
             c.world.faults.clear()
             await asyncio.sleep(0.05)
-            assert (await c.post("/api/reset")).status_code == 200
-            await wait_state(c, "READY")
+            r = await c.post("/api/reset")
+            assert r.status_code == 200 and r.json()["state"] == "ENABLED"
+            await ready(c)
             await c.post("/api/runs", json={"name": "oval", "duration_s": 3.0})
             await asyncio.sleep(0.2)
             c.pipe.controllers[-1].nan_next = True  # FakeActuators raises if NaN ever reaches it
             s = await wait_state(c, "FAULT")
             assert s["fault"]["kind"] == "limits"
+
     run(main())
 
 
@@ -226,8 +247,15 @@ def test_suction_pump_schedule_is_off_on_transit_hops():
 
     t = np.array([0.0, 1.0, 2.0, 3.0])
     pts = np.array([[0, 0, 170.0], [5, 0, 170.0], [10, 0, 169.0], [15, 0, 170.0]])
-    spec = RunSpec(kind="suction", name="s", t_s=t, points_mm=pts, duration_s=3.0, pump=True,
-                   pump_schedule=np.array([True, True, False, True]))
+    spec = RunSpec(
+        kind="suction",
+        name="s",
+        t_s=t,
+        points_mm=pts,
+        duration_s=3.0,
+        pump=True,
+        pump_schedule=np.array([True, True, False, True]),
+    )
     assert spec.pump_at(0.5) and not spec.pump_at(1.5) and spec.pump_at(2.5)
     assert RunSpec(kind="trajectory", name="t", t_s=t, points_mm=pts, duration_s=3.0).pump_at(1.5) is False
 
@@ -240,14 +268,23 @@ def test_json_answers_survive_nan_and_internal_errors_are_json(tmp_path):
 
     async def main(tmp_path):
         async with running_app(tmp_path) as c:
+
             def boom():
                 raise RuntimeError("simulated bug")
+
             c.app.add_api_route("/api/_boom", lambda: boom(), methods=["GET"])
-            anon = httpx.AsyncClient(transport=httpx.ASGITransport(app=c.app, raise_app_exceptions=False),
-                                     base_url="http://test", headers={"Authorization": f"Bearer {TOKEN}"})
+            anon = httpx.AsyncClient(
+                transport=httpx.ASGITransport(app=c.app, raise_app_exceptions=False),
+                base_url="http://test",
+                headers={"Authorization": f"Bearer {TOKEN}"},
+            )
             r = await anon.get("/api/_boom")
-            assert r.status_code == 500 and r.json() == {"error": "internal", "detail": "RuntimeError: simulated bug",
-                                                         "field": None}
+            assert r.status_code == 500 and r.json() == {
+                "error": "internal",
+                "detail": "RuntimeError: simulated bug",
+                "field": None,
+            }
+
     run(main(tmp_path))
 
 
@@ -272,4 +309,5 @@ def test_status_is_complete_before_the_first_tick(tmp_path, monkeypatch):
             for key in ("state", "mode", "fault", "tip_mm", "pump_on", "homed", "run", "loop"):
                 assert key in s, key
             assert s["mode"] == "sim" and s["state"] == "DISABLED"
+
     run(main())

@@ -1,6 +1,7 @@
 """The control loop in its own process (the default of `vertip serve`): the API works through
 the proxy, a dead control process is a FAULT the operator sees, and a dead API process makes
 the control process stop into its safe state and close the recording."""
+
 import os
 import re
 import signal
@@ -10,19 +11,38 @@ import time
 
 import httpx
 import pytest
-
 from fakes import TOKEN
-from vertip.server.control_process import LeaseMirror, RemoteLoop, pack_exception, unpack_exception
+
+from vertip.server.auth import Lease
 from vertip.server.config import ServerConfig
+from vertip.server.control_process import LeaseMirror, RemoteLoop, pack_exception, unpack_exception
 from vertip.server.errors import StateConflict
 from vertip.server.recording import read_recording
-from vertip.server.auth import Lease
 
 
 def _serve(rec_dir, *extra):
-    proc = subprocess.Popen([sys.executable, "-m", "vertip.server.cli", "serve", "--port", "0", "--no-viser",
-                             "--rate-hz", "50", "--recordings", str(rec_dir), "--token", TOKEN, *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vertip.server.cli",
+            "serve",
+            "--port",
+            "0",
+            "--no-viser",
+            "--rate-hz",
+            "50",
+            "--recordings",
+            str(rec_dir),
+            "--token",
+            TOKEN,
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
+    )
     line = proc.stdout.readline()
     m = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=", line)
     if not m:
@@ -53,13 +73,30 @@ def _alive(pid):
         return False
 
 
+def _heartbeat(base, stop):
+    """Like the project's own clients: renew the lease while connected (the dead-man watches it)."""
+    with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=5) as hb:
+        while not stop.wait(0.2):
+            try:
+                hb.post("/api/control/heartbeat", json={"client_id": "api"})
+            except httpx.HTTPError:
+                pass
+
+
 @pytest.fixture
 def console(tmp_path):
+    import threading
+
     proc, base = _serve(tmp_path)
     c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+    stop = threading.Event()
+    beat = threading.Thread(target=_heartbeat, args=(base, stop), daemon=True)
+    beat.start()
     try:
         yield proc, c, tmp_path
     finally:
+        stop.set()
+        beat.join(2)
         c.close()
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -121,8 +158,7 @@ def test_dead_control_process_is_a_fault_and_nothing_moves(console):
     assert any(e["kind"] == "fault.control_process" for e in st["events"])
     r = c.post("/api/runs", json={"name": "oval", "duration_s": 5.0})
     assert r.status_code == 409 and "FAULT" in r.text
-    r = c.post("/api/reset")
-    assert r.status_code == 503 and "restart the console" in r.json()["detail"]
+    assert c.post("/api/enable").status_code == 409  # nothing but reset leaves FAULT
     assert c.get("/api/health").json()["state"] == "FAULT"
 
 
@@ -179,7 +215,7 @@ def test_remote_loop_fault_on_death_fails_pending_requests():
     rl._pending[1] = fut
     rl._die("the control process died (exit code -9)")
     assert rl.state.value == "FAULT" and rl.snapshot["pump_on"] is False and rl.snapshot["run"] is None
-    with pytest.raises(Exception, match="restart the console"):
+    with pytest.raises(Exception, match="press Reset to restart it"):
         fut.result(0)
     with pytest.raises(Exception, match="not running"):
         rl.submit("abort").result(0)
@@ -188,8 +224,9 @@ def test_remote_loop_fault_on_death_fails_pending_requests():
 def test_silent_browser_pauses_its_run_across_the_process_boundary(console):
     """The lease lives in the API process, the pause decision in the control process."""
     proc, c, _ = console
-    browser = {"X-Client-Id": "browser-1"}
-    assert c.post("/api/control/acquire", json={"client_id": "browser-1"}, headers=browser).status_code == 200
+    got = c.post("/api/control/acquire", json={"client_id": "browser"})
+    assert got.status_code == 200, got.text
+    browser = {"X-Lease": got.json()["lease"]}
     assert c.post("/api/enable", headers=browser).status_code == 200
     assert c.post("/api/home", headers=browser).status_code == 200
     _wait(c, lambda s: s["state"] == "READY")
@@ -198,9 +235,9 @@ def test_silent_browser_pauses_its_run_across_the_process_boundary(console):
     t0 = time.monotonic()
     for _ in range(5):  # heartbeats keep it running
         time.sleep(0.3)
-        c.get("/api/status", headers=browser)
+        c.post("/api/control/heartbeat", headers=browser)
     assert c.get("/api/status").json()["state"] == "RUNNING"
-    t1 = time.monotonic()  # now silent: paused after ~1 s (browser_silence_s), long before the lease lapses
+    t1 = time.monotonic()  # now silent: paused after ~1 s (deadman_s), long before the lease lapses
     st = _wait(c, lambda s: s["state"] == "PAUSED", 5.0)
     assert 0.8 < time.monotonic() - t1 < 2.5 and time.monotonic() - t0 > 1.5
     assert not st["pump_on"] and any("silent" in e["message"] for e in st["events"])
@@ -224,3 +261,63 @@ def test_a_control_process_that_stops_ticking_is_killed_and_shown(console):
         except ProcessLookupError:
             pass
     assert c.post("/api/enable").status_code in (409, 503)
+
+
+def test_a_killed_control_process_recovers_with_reset_and_home(console):
+    """Same API process, same token: Reset starts a fresh control process (ENABLED), Home -> READY;
+    the killed run's recording ends with a line saying what happened."""
+    proc, c, rec_dir = console
+    _ready(c)
+    r = c.post("/api/runs", json={"name": "oval", "duration_s": 20.0})
+    assert r.status_code == 201, r.text
+    rec_id = r.json()["recording_id"]
+    time.sleep(0.5)
+    pid = c.get("/api/status").json()["loop"]["control_pid"]
+    os.kill(pid, signal.SIGKILL)
+    st = _wait(c, lambda s: s["state"] == "FAULT", 10)
+    assert st["fault"]["kind"] == "control_process"
+    rec = read_recording(rec_dir / rec_id)
+    assert rec.complete and rec.end["status"] == "fault" and "control process" in rec.end["reason"]
+    r = c.post("/api/reset", timeout=90)  # spawns a fresh control process (imports, rig)
+    assert r.status_code == 200, r.text
+    assert r.json()["state"] == "ENABLED"
+    new_pid = c.get("/api/status").json()["loop"]["control_pid"]
+    assert new_pid != pid and _alive(new_pid)
+    assert c.post("/api/runs", json={"name": "oval", "duration_s": 2.0}).status_code == 409  # re-home first
+    r = c.post("/api/home")
+    assert r.status_code == 200, (r.text, c.get("/api/status").json().get("fault"))
+    _wait(c, lambda s: s["state"] == "READY")
+    r = c.post("/api/runs", json={"name": "oval", "duration_s": 2.0})
+    assert r.status_code == 201, r.text
+    _wait(c, lambda s: s["state"] == "READY" and s["run"] is None, 30)
+
+
+def test_a_starved_api_process_does_not_kill_a_ticking_control_process():
+    """The watchdog judges the child by its own tick stamp: when this (API) process is the one
+    that stalls, the ticks queue unread in the pipe, and the child must not be killed for it."""
+    import asyncio
+    import threading
+
+    async def scenario():
+        rl = RemoteLoop(ServerConfig(token=TOKEN, viser=False, rate_hz=20.0), Lease(3.0))
+        await rl.start()
+        try:
+            assert rl.stall_limit_s() == 1.0
+            stalled = threading.Event()
+
+            def stall_once(_tick):  # runs on the receive thread: nothing is read for 2.5 s
+                if not stalled.is_set():
+                    stalled.set()
+                    time.sleep(2.5)
+
+            rl.tick_listeners.append(stall_once)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 4.0:
+                await asyncio.sleep(0.1)
+            assert stalled.is_set()
+            assert rl._dead is None, rl._dead
+            assert rl._proc.is_alive() and rl.state.value != "FAULT"
+        finally:
+            await rl.stop()
+
+    asyncio.run(scenario())

@@ -1,21 +1,42 @@
 """Recorder/reader: crash safety, torn lines, ids that cannot escape, report and replay."""
+
 import asyncio
 import json
 
 import pandas as pd
 import pytest
-
 from fakes import ready, running_app, wait_run
+
 from vertip.core.errors import InvalidInputError
 from vertip.server.recording import Recorder, read_recording, recording_path, report
 from vertip.server.replay import Replayer
 
 
 def _ticks(n):
-    return [{"type": "tick", "tick": i, "t_s": i * 0.05, "wall_s": 0.0, "state": "RUNNING", "phase": "track",
-             "trial": 1, "des_x_mm": float(i), "des_y_mm": 0.0, "des_z_mm": 170.0, "tip_x_mm": float(i) + 1.0,
-             "tip_y_mm": 0.0, "tip_z_mm": 170.0, "theta_deg": 2.0, "psi0_rad": 0.0, "psi1_rad": 0.0,
-             "psi2_rad": 0.0, "psi3_rad": 0.0, "h_mm": 10.0} for i in range(n)]
+    return [
+        {
+            "type": "tick",
+            "tick": i,
+            "t_s": i * 0.05,
+            "wall_s": 0.0,
+            "state": "RUNNING",
+            "phase": "track",
+            "trial": 1,
+            "des_x_mm": float(i),
+            "des_y_mm": 0.0,
+            "des_z_mm": 170.0,
+            "tip_x_mm": float(i) + 1.0,
+            "tip_y_mm": 0.0,
+            "tip_z_mm": 170.0,
+            "theta_deg": 2.0,
+            "psi0_rad": 0.0,
+            "psi1_rad": 0.0,
+            "psi2_rad": 0.0,
+            "psi3_rad": 0.0,
+            "h_mm": 10.0,
+        }
+        for i in range(n)
+    ]
 
 
 def test_recorder_lines_report_and_pandas(tmp_path):
@@ -39,7 +60,7 @@ def test_torn_last_line_is_reported_as_truncated(tmp_path):
     rec.close()
     data = rec.path.read_bytes()
     end = data.rstrip(b"\n").rfind(b"\n")
-    rec.path.write_bytes(data[:end + 1] + b'{"type":"tick","tick":99,"t_')  # crash mid-line
+    rec.path.write_bytes(data[: end + 1] + b'{"type":"tick","tick":99,"t_')  # crash mid-line
     r = read_recording(rec.path)
     assert r.truncated and len(r.ticks) == 5 and not r.complete
 
@@ -92,6 +113,7 @@ def test_replay_and_report_endpoints(tmp_path):
             assert r.json()["t_s"] == pytest.approx(0.1)
             assert (await c.post(f"/api/replays/{pid}/control", json={"action": "jump"})).status_code == 422
             assert (await c.post("/api/replays", json={"recording_id": "nope.jsonl"})).status_code == 404
+
     asyncio.run(main())
 
 
@@ -150,4 +172,5 @@ def test_a_recording_that_cannot_be_written_is_shown_and_the_run_goes_on(tmp_pat
                     break
                 await asyncio.sleep(0.02)
             assert st["recording_errors"] and st["state"] == "RUNNING"
+
     asyncio.run(main())

@@ -1,12 +1,13 @@
 """The viser scene follows the loop without blocking it, and offers nothing that moves the robot."""
+
 import asyncio
 
 import numpy as np
-
 from fakes import ready, running_app
+
 from vertip.core.config import DEFAULT_GEOMETRY
 from vertip.core.kinematics import forward
-from vertip.server.scene import backbone, tube_faces, tube_mesh, workspace_points, RING
+from vertip.server.scene import RING, backbone, tube_faces, tube_mesh, workspace_points
 
 
 def test_backbone_ends_at_forward_kinematics_tips():
@@ -43,6 +44,7 @@ def test_scene_updates_live_and_has_no_controls(tmp_path):
             assert not np.allclose(np.array(scene.tube.vertices), v0)
             assert len(scene.trace) > 2 and scene.planned_h is not None
             assert not scene.server.gui._gui_input_handle_from_uuid  # no GUI inputs: nothing in viser moves the robot
+
     asyncio.run(main())
 
 
@@ -64,8 +66,15 @@ def test_scene_process_draws_coalesced_ticks_and_exits_with_its_owner():
         while time.monotonic() - t0 < 1.0:  # a 500 Hz producer: the proxy never blocks it
             psi = [0.3 + 0.2 * np.sin(pushed / 50), 0.2, 0.4, 0.2 + np.pi]
             tip = forward(g, np.asarray(psi), 5.0).tip_mm
-            sp.push_tick({"psi_rad": psi, "h_mm": 5.0, "tip_mm": list(tip), "desired_tip_mm": list(tip),
-                          "seg_tips_mm": [list(tip), list(tip)]})
+            sp.push_tick(
+                {
+                    "psi_rad": psi,
+                    "h_mm": 5.0,
+                    "tip_mm": list(tip),
+                    "desired_tip_mm": list(tip),
+                    "seg_tips_mm": [list(tip), list(tip)],
+                }
+            )
             pushed += 1
             time.sleep(0.002)
         time.sleep(0.2)

@@ -1,4 +1,5 @@
 """Fault injection from the simulator during runs: each ends in FAULT with the recording intact."""
+
 import asyncio
 
 from fakes import read_closed_recording, running_sim_app, wait_state
@@ -23,7 +24,7 @@ def test_sim_faults_end_in_fault_and_recordings_keep_every_tick(tmp_path):
                 ("servo lost", lambda: f.lose_servo(2), {"device"}),
                 ("serial timeout", lambda: f.serial_timeout(1), {"device"}),
                 ("camera stopped", f.stop_camera, {"camera"}),
-                ("marker occluded", lambda: f.occlude("seg2_tip", 5.0), {"tracking"}),
+                ("marker occluded", lambda: f.occlude("seg2_tip", 10.0), {"tracking"}),  # > loss + back-off bound
             ]
             for name, inject, kinds in injections:
                 await _to_ready(c)
@@ -32,7 +33,8 @@ def test_sim_faults_end_in_fault_and_recordings_keep_every_tick(tmp_path):
                 rec_id = r.json()["recording_id"]
                 await asyncio.sleep(0.5)
                 inject()
-                s = await wait_state(c, "FAULT", timeout_s=5)
+                # a lost marker first backs off for up to 2.5 s (server/control/recovery.py), then faults
+                s = await wait_state(c, "FAULT", timeout_s=8)
                 assert s["fault"]["kind"] in kinds, (name, s["fault"])
                 assert s["pump_on"] is False
                 rec = read_closed_recording(tmp_path / rec_id)
@@ -44,11 +46,13 @@ def test_sim_faults_end_in_fault_and_recordings_keep_every_tick(tmp_path):
                 await asyncio.sleep(0.3)
                 r = await c.post("/api/reset")
                 assert r.status_code == 200, (name, r.text)
+
     asyncio.run(main())
 
 
 def test_relative_jog_moves_the_measured_tip_by_the_step_on_the_biased_plant(tmp_path):
     """On the `paper` plant the model is off by mm: a +x step must still move the real tip +x."""
+
     async def main():
         async with running_sim_app(tmp_path) as c:
             app = c.app
@@ -73,4 +77,5 @@ def test_relative_jog_moves_the_measured_tip_by_the_step_on_the_biased_plant(tmp
             truth1 = app.state.ctx.loop.rig.ground_truth()["tip_mm"][0]
             assert abs((x1 - x0) - 10.0) < 2.0, (x0, x1)
             assert abs((truth1 - truth0) - 10.0) < 2.0, (truth0, truth1)
+
     asyncio.run(main())

@@ -1,18 +1,29 @@
 """The pure transition table: every legal and illegal (state, request) pair."""
-from vertip.server.states import Request, State, TRANSITIONS, check
+
+from vertip.server.states import TRANSITIONS, Request, State, check
 
 S, R = State, Request
 
 LEGAL = {
     (S.DISABLED, R.ENABLE): S.ENABLED,
-    (S.ENABLED, R.HOME): S.HOMING, (S.READY, R.HOME): S.HOMING,
-    (S.HOMING, R.HOMED): S.READY, (S.HOMING, R.ABORT): S.ENABLED,
-    (S.READY, R.RUN): S.RUNNING, (S.RUNNING, R.FINISH): S.READY,
-    (S.RUNNING, R.PAUSE): S.PAUSED, (S.PAUSED, R.RESUME): S.RUNNING,
-    (S.RUNNING, R.ABORT): S.READY, (S.PAUSED, R.ABORT): S.READY,
-    (S.READY, R.JOG): S.READY, (S.FAULT, R.RESET): S.ENABLED,
-    (S.ENABLED, R.DISABLE): S.DISABLED, (S.READY, R.DISABLE): S.DISABLED,
-    (S.PAUSED, R.DISABLE): S.DISABLED, (S.FAULT, R.DISABLE): S.DISABLED,
+    (S.ENABLED, R.HOME): S.HOMING,
+    (S.READY, R.HOME): S.HOMING,
+    (S.HOMING, R.HOMED): S.READY,
+    (S.HOMING, R.ABORT): S.ENABLED,
+    (S.READY, R.RUN): S.RUNNING,
+    (S.RUNNING, R.FINISH): S.READY,
+    (S.RUNNING, R.PAUSE): S.PAUSED,
+    (S.PAUSED, R.RESUME): S.RUNNING,
+    (S.RUNNING, R.ABORT): S.READY,
+    (S.PAUSED, R.ABORT): S.READY,
+    (S.READY, R.JOG): S.READY,
+    (S.FAULT, R.RESET): S.ENABLED,
+    (S.ENABLED, R.DISABLE): S.DISABLED,
+    (S.READY, R.DISABLE): S.DISABLED,
+    (S.PAUSED, R.DISABLE): S.DISABLED,
+    (S.FAULT, R.DISABLE): S.DISABLED,
+    (S.FAULT, R.REBOOT): S.FAULT,
+    (S.DISABLED, R.REBOOT): S.DISABLED,
 }
 
 
@@ -44,5 +55,5 @@ def test_every_other_pair_is_illegal_and_says_what_is_needed():
 
 def test_no_way_out_of_fault_but_reset_disable_abort():
     outs = {r for (s, r) in TRANSITIONS if s == S.FAULT}
-    assert outs == {R.RESET, R.DISABLE, R.ABORT, R.FAULT}
+    assert outs == {R.RESET, R.DISABLE, R.ABORT, R.FAULT, R.REBOOT}  # reboot stays in FAULT
     assert check(S.FAULT, R.ENABLE).ok is False and check(S.FAULT, R.RUN).ok is False

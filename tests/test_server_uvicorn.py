@@ -1,4 +1,5 @@
 """A real uvicorn: WebSocket telemetry, abort over the socket, and kill -9 during a run."""
+
 import asyncio
 import json
 import os
@@ -11,9 +12,9 @@ import time
 
 import httpx
 import uvicorn
+from fakes import TOKEN, make_fake
 from websockets.asyncio.client import connect
 
-from fakes import TOKEN, make_fake
 from vertip.server.app import create_app
 from vertip.server.config import ServerConfig
 from vertip.server.recording import read_recording
@@ -30,11 +31,15 @@ def _free_port():
 def test_websocket_telemetry_auth_and_abort(tmp_path):
     async def main():
         rig, pipe, world = make_fake()
-        app = create_app(ServerConfig(rate_hz=50, viser=False, recordings_dir=tmp_path, token=TOKEN,
-                                      approach_speed_mm_s=200), rig=rig, pipeline=pipe)
+        app = create_app(
+            ServerConfig(rate_hz=50, viser=False, recordings_dir=tmp_path, token=TOKEN, approach_speed_mm_s=200),
+            rig=rig,
+            pipeline=pipe,
+        )
         port = _free_port()
-        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                               ws="websockets-sansio"))
+        server = uvicorn.Server(
+            uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets-sansio")
+        )
         task = asyncio.create_task(server.serve())
         while not server.started:
             await asyncio.sleep(0.02)
@@ -53,8 +58,20 @@ def test_websocket_telemetry_auth_and_abort(tmp_path):
                     ticks = [json.loads(await ws.recv()) for _ in range(10)]
                     nums = [t["tick"] for t in ticks]
                     assert all(t["type"] == "tick" for t in ticks) and nums == sorted(nums)
-                    for key in ("t_s", "state", "desired_tip_mm", "tip_mm", "error_mm", "theta_deg", "psi_rad",
-                                "cables_mm", "h_mm", "pump_on", "events", "loop"):
+                    for key in (
+                        "t_s",
+                        "state",
+                        "desired_tip_mm",
+                        "tip_mm",
+                        "error_mm",
+                        "theta_deg",
+                        "psi_rad",
+                        "cables_mm",
+                        "h_mm",
+                        "pump_on",
+                        "events",
+                        "loop",
+                    ):
                         assert key in ticks[-1], key
                     await c.post("/api/enable")
                     await c.post("/api/home")
@@ -80,15 +97,34 @@ def test_websocket_telemetry_auth_and_abort(tmp_path):
         finally:
             server.should_exit = True
             await task
+
     asyncio.run(main())
 
 
 def test_kill_9_during_run_leaves_readable_recording(tmp_path):
     """Both processes (API and control) killed at once, as in a power cut of the PC."""
     rec_dir = tmp_path / "rec"
-    proc = subprocess.Popen([sys.executable, "-m", "vertip.server.cli", "serve", "--port", "0", "--no-viser",
-                             "--rate-hz", "50", "--recordings", str(rec_dir), "--token", TOKEN],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vertip.server.cli",
+            "serve",
+            "--port",
+            "0",
+            "--no-viser",
+            "--rate-hz",
+            "50",
+            "--recordings",
+            str(rec_dir),
+            "--token",
+            TOKEN,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
+    )
     try:
         line = proc.stdout.readline()
         m = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=", line)

@@ -1,5 +1,6 @@
 """Sim camera with its own grabber thread (make_sim_rig(threaded_camera=True)): same frames and
 faults as the lazy default, never renders on the caller's thread, stopped and joined by close()."""
+
 import threading
 import time
 
@@ -34,7 +35,7 @@ def _rig(threaded, **kw):
 
 
 def _pose(rig, clock, p, t):
-    r = ik_vertical(G, p)
+    r = ik_vertical(G, p, project=True)
     rig.actuators.write_displacements(cables_from_config(G, r.psi_rad))
     rig.slide.move_to(float(r.h_mm), 50.0)
     clock.t = t
@@ -153,7 +154,7 @@ def test_threaded_dropped_frames_match_lazy():
     try:
         seqs = {False: [], True: []}
         for k in range(1, 25):
-            for (rig, clock), threaded in zip(made, (False, True)):
+            for (rig, clock), threaded in zip(made, (False, True), strict=True):
                 clock.t = 2.0 + k / rig.world.fps
                 rig.actuators.read()
                 if threaded:
@@ -172,6 +173,7 @@ def test_threaded_dropped_frames_match_lazy():
 def test_grabber_failure_is_raised_from_latest():
     rig, clock = _rig(True)
     try:
+
         def broken(*a, **kw):
             raise RuntimeError("render exploded")
 

@@ -1,4 +1,5 @@
 """Sim rig: interfaces, limits, determinism, fault injection raising typed errors."""
+
 import math
 
 import numpy as np
@@ -33,7 +34,7 @@ def _rig(scenario="paper", seed=0, **kw):
 
 
 def _pose(rig, clock, p, settle=2.0):
-    r = ik_vertical(G, p)
+    r = ik_vertical(G, p, project=True)
     rig.actuators.write_displacements(cables_from_config(G, r.psi_rad))
     rig.slide.move_to(float(r.h_mm), 50.0)
     clock.t += settle
@@ -93,7 +94,7 @@ def test_slide_homing_travel_and_feed():
 
 
 def test_ideal_plant_equals_model_and_paper_is_off_by_mm():
-    r = ik_vertical(G, [30.0, 10.0, 170.0])
+    r = ik_vertical(G, [30.0, 10.0, 170.0], project=False)
     q = cables_from_config(G, r.psi_rad)
     tips = {}
     for sc in ("ideal", "paper", "harsh"):

@@ -1,4 +1,5 @@
 """Image <-> work-plane homography: fit, pose, round trips, errors."""
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -67,12 +68,19 @@ def test_scaled_image_homography_maps_the_same_points():
     assert np.allclose(hs.to_plane(small), h.to_plane(px))
 
 
-@pytest.mark.parametrize("px, mm, needle", [
-    (np.zeros((3, 2)), np.zeros((3, 2)), ">= 4"),
-    (np.array([[0, 0], [1, 1], [2, 2], [3, 3]], float), np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), "collinear"),
-    (np.zeros((4, 2)), np.zeros((5, 2)), "matching"),
-    (np.full((4, 2), np.nan), np.zeros((4, 2)), "finite"),
-])
+@pytest.mark.parametrize(
+    "px, mm, needle",
+    [
+        (np.zeros((3, 2)), np.zeros((3, 2)), ">= 4"),
+        (
+            np.array([[0, 0], [1, 1], [2, 2], [3, 3]], float),
+            np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float),
+            "collinear",
+        ),
+        (np.zeros((4, 2)), np.zeros((5, 2)), "matching"),
+        (np.full((4, 2), np.nan), np.zeros((4, 2)), "finite"),
+    ],
+)
 def test_bad_correspondences_raise(px, mm, needle):
     with pytest.raises(InvalidInputError, match=needle):
         fit_homography(px, mm)

@@ -1,4 +1,5 @@
 """plan_suction end to end: robot coordinates, reach clipping, calibration gate, downscaling, regions."""
+
 import cv2
 import numpy as np
 import pytest
@@ -6,8 +7,14 @@ import pytest
 from vertip.core.config import RobotGeometry
 from vertip.core.errors import InvalidInputError, UnreachableError
 from vertip.core.ik import plane_reach_mm
-from vertip.core.suction import (CalibrationRequiredError, Polygon, Seed, homography_from_pose, plan_suction,
-                                 top_view_pose)
+from vertip.core.suction import (
+    CalibrationRequiredError,
+    Polygon,
+    Seed,
+    homography_from_pose,
+    plan_suction,
+    top_view_pose,
+)
 from vertip.core.suction.scenes import make_scene
 from vertip.core.types import D435_640x480, Intrinsics
 
@@ -109,8 +116,10 @@ def test_large_image_is_planned_on_a_downscaled_copy():
     assert plan.work_scale < 0.5 and plan.mask.shape == (1440, 1920)
     assert any("downscaled" in w for w in plan.warnings)
     # the path, in original pixels, lies on the pool
-    inside = plan.mask[np.clip(np.round(plan.path_px[:, 1]).astype(int), 0, 1439),
-                       np.clip(np.round(plan.path_px[:, 0]).astype(int), 0, 1919)]
+    inside = plan.mask[
+        np.clip(np.round(plan.path_px[:, 1]).astype(int), 0, 1439),
+        np.clip(np.round(plan.path_px[:, 0]).astype(int), 0, 1919),
+    ]
     assert inside.mean() > 0.9
 
 

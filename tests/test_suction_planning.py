@@ -1,12 +1,12 @@
 """Algorithm 2 steps on hand-made masks: pixelisation, zig-zag order, gaps, pieces, spline, coverage."""
+
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from vertip.core.errors import InvalidInputError
-from vertip.core.suction.planning import (boustrophedon, coverage_fraction, pixelise, plan_coverage,
-                                          row_runs)
-import pytest
+from vertip.core.suction.planning import boustrophedon, coverage_fraction, pixelise, plan_coverage, row_runs
 
 
 def _order(grid):
@@ -38,6 +38,7 @@ def _inside(g):
         t = np.linspace(0, 1, 50)[:, None]
         p = a + t * (b - a)
         return bool(g[np.floor(p[:, 1]).astype(int), np.floor(p[:, 0]).astype(int)].all())
+
     return ok
 
 
@@ -59,7 +60,7 @@ def test_rows_with_gaps_are_split_into_runs_and_never_cross_the_gap(bottom_rows)
     order, piece = boustrophedon(g, _centre, ok)
     assert set(order) == set(map(tuple, np.argwhere(g)))
     assert set(piece) == {0}
-    for a, b in zip(order[:-1], order[1:]):
+    for a, b in zip(order[:-1], order[1:], strict=False):
         assert ok(_centre(a), _centre(b)), (a, b)
 
 
@@ -100,7 +101,7 @@ def test_spline_falls_back_where_it_would_leave_a_thin_region():
     m = np.zeros((80, 200), bool)
     m[10:70, 10:30] = True  # a comb: thin teeth make the spline overshoot at every turn
     for x in range(30, 190, 24):
-        m[10:70, x:x + 6] = True
+        m[10:70, x : x + 6] = True
     m[10:16, 10:190] = True
     cp = plan_coverage(m, (5.0, 5.0), 1.0)
     assert cp.max_excursion <= 1.0 + 0.5

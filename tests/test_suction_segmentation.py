@@ -1,4 +1,5 @@
 """Segmentation, region picking, image validation/decoding for automated suction."""
+
 import cv2
 import numpy as np
 import pytest
@@ -46,15 +47,18 @@ def test_unknown_method_is_refused():
         segment_blood(make_scene(0).image_rgb, method="magic")
 
 
-@pytest.mark.parametrize("bad, needle", [
-    ("not an image", "numpy array"),
-    (np.zeros((100, 100), np.uint8), "grayscale"),
-    (np.zeros((4, 4, 3), np.uint8), "too small"),
-    (np.zeros((50, 50, 3), np.int32), "dtype"),
-    (np.full((50, 50, 3), 2.0), "float"),
-    (np.full((50, 50, 3), np.nan), "NaN"),
-    (np.zeros((0, 0, 3), np.uint8), "too small"),
-])
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        ("not an image", "numpy array"),
+        (np.zeros((100, 100), np.uint8), "grayscale"),
+        (np.zeros((4, 4, 3), np.uint8), "too small"),
+        (np.zeros((50, 50, 3), np.int32), "dtype"),
+        (np.full((50, 50, 3), 2.0), "float"),
+        (np.full((50, 50, 3), np.nan), "NaN"),
+        (np.zeros((0, 0, 3), np.uint8), "too small"),
+    ],
+)
 def test_bad_images_raise_typed_errors(bad, needle):
     with pytest.raises(InvalidInputError, match=needle):
         as_rgb_uint8(bad)

@@ -1,4 +1,5 @@
 """Pool model, renderer and a full pure simulated suction run."""
+
 import numpy as np
 import pytest
 
@@ -88,7 +89,10 @@ def test_render_top_view_shows_the_pool_shrink():
     bg = tissue_background(1)
     before = render_top_view(pool, hom, background=bg)
     assert before.shape == (480, 640, 3) and before.dtype == np.uint8
-    red = lambda im: ((im[:, :, 0].astype(int) - im[:, :, 1]) > 90).sum()
+
+    def red(im):
+        return ((im[:, :, 0].astype(int) - im[:, :, 1]) > 90).sum()
+
     assert red(before) > 0.5 * sc.mask_gt.sum()
     p = pool
     c = np.mean(np.argwhere(p.depth_mm > 0), axis=0)[::-1] * p.cell_mm + p.origin_mm

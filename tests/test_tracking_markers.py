@@ -1,4 +1,5 @@
 """Tracker on rendered frames, camera calibration from the ChArUco board, estimator bridging."""
+
 import numpy as np
 import pytest
 
@@ -41,7 +42,7 @@ def test_tracker_recovers_marker_positions_within_noise():
     errs, theta_err = [], []
     for _ in range(12):
         p = [rng.uniform(-35, 35), rng.uniform(-35, 35), rng.uniform(155, 175)]
-        r = ik_vertical(G, p)
+        r = ik_vertical(G, p, project=True)
         rig.actuators.write_displacements(cables_from_config(G, r.psi_rad))
         rig.slide.move_to(float(r.h_mm), 50.0)
         clock.t += 2.0
@@ -53,8 +54,10 @@ def test_tracker_recovers_marker_positions_within_noise():
             errs.append(np.linalg.norm(pt - truth.markers_mm[name]))
             assert m.pixel_uv[name].shape == (2,)
         if "tip_marker_1" in m.points_mm and "tip_marker_2" in m.points_mm:
-            theta_err.append(tip_angle_from_markers_deg(m.points_mm["tip_marker_1"], m.points_mm["tip_marker_2"])
-                             - truth.tip_angle_deg)
+            theta_err.append(
+                tip_angle_from_markers_deg(m.points_mm["tip_marker_1"], m.points_mm["tip_marker_2"])
+                - truth.tip_angle_deg
+            )
     errs = np.array(errs)
     assert np.max(errs) < 2.0  # the paper's +-2 mm
     assert np.median(errs) < 0.5
@@ -94,6 +97,7 @@ def test_calibration_without_board_is_an_error():
 
 def rig_intr():
     from vertip.core.types import D435_640x480
+
     return D435_640x480
 
 
@@ -113,8 +117,12 @@ def test_estimator_bridges_half_second_occlusion_of_every_marker():
 
 def test_estimator_ages_gating_and_nan():
     est = TipEstimator(G)
-    pts = {"seg1_tip": np.array([0, 0, 100.0]), "seg2_tip": np.array([0, 0, 150.0]),
-           "tip_marker_1": np.array([0, 0, 161.0]), "tip_marker_2": np.array([0, 0, 177.0])}
+    pts = {
+        "seg1_tip": np.array([0, 0, 100.0]),
+        "seg2_tip": np.array([0, 0, 150.0]),
+        "tip_marker_1": np.array([0, 0, 161.0]),
+        "tip_marker_2": np.array([0, 0, 177.0]),
+    }
     s = est.update(Measurement(t_s=0.0, points_mm=pts), 0.0)
     assert s.valid and s.tip_angle_deg == pytest.approx(0.0, abs=1e-9)
     bad = dict(pts, seg2_tip=np.array([np.nan, 0, 0]))

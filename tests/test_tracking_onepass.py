@@ -1,5 +1,6 @@
 """One labelling pass per frame (core/tracking.py): same measurements as the legacy per-group
 labelling, and stacked boxes never leak components into each other."""
+
 import numpy as np
 
 from vertip.core.config import DEFAULT_GEOMETRY as G
@@ -7,7 +8,7 @@ from vertip.core.ik import ik_vertical
 from vertip.core.kinematics import cables_from_config
 from vertip.core.tracking import MarkerTracker, _label_boxes
 from vertip.drivers.sim import make_sim_rig
-from vertip.server.commands.bench_tracking import LegacyMarkerTracker
+from vertip.server.commands.bench_baselines import LegacyMarkerTracker
 
 
 class Clock:
@@ -31,7 +32,7 @@ def test_same_measurements_as_legacy_labelling_through_motion_occlusion_and_loss
     seen, last = 0, -1
     for k in range(60):
         if k % 12 == 0:  # jumps far enough to leave the ROI: full-frame search in both
-            r = ik_vertical(G, [rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(150, 180)])
+            r = ik_vertical(G, [rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(150, 180)], project=True)
             rig.actuators.write_displacements(cables_from_config(G, r.psi_rad))
             rig.slide.move_to(float(r.h_mm), 50.0)
         if k in (20, 40):

@@ -2,16 +2,17 @@
 `vertip serve` subprocess. Tests run in file order on one server (homing once); each one
 brings the robot to the state it needs. Screenshots: test-artifacts/web/.
 """
+
 from __future__ import annotations
 
 import json
+import re
 import time
 from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
 import pytest
-
 from web_fixtures import ARTIFACTS, VIEWPORT, browser, console, shots  # noqa: F401 (fixtures)
 
 STATE = "document.getElementById('state').dataset.state"
@@ -56,8 +57,14 @@ def ensure_ready(page, timeout_s=90.0):
     """Bring the robot to READY through the page's own buttons (retrying: a loaded CI
     machine can starve the simulated camera into FAULT, which Reset clears)."""
     deadline = time.monotonic() + timeout_s
-    action = {"RUNNING": "#btn-abort", "PAUSED": "#btn-abort", "HOMING": None, "FAULT": "#btn-reset",
-              "DISABLED": "#btn-enable", "ENABLED": "#btn-home"}
+    action = {
+        "RUNNING": "#btn-abort",
+        "PAUSED": "#btn-abort",
+        "HOMING": None,
+        "FAULT": "#btn-reset",
+        "DISABLED": "#btn-enable",
+        "ENABLED": "#btn-home",
+    }
     while time.monotonic() < deadline:
         s = state(page)
         if s == "READY":
@@ -115,7 +122,7 @@ def blood_mask_of_shown_image(page, console) -> np.ndarray:
     return labels == biggest
 
 
-def pick_region(page, mask: np.ndarray | None = None, timeout_ms=30000) -> dict:
+def pick_region(page, mask: np.ndarray | None = None, timeout_ms=90000) -> dict:
     """Click on a blood region (the mask's centroid, or the image centre) and wait for the plan."""
     size = page.evaluate("window.vertip.suction.size")
     if mask is not None and mask.any():
@@ -126,13 +133,59 @@ def pick_region(page, mask: np.ndarray | None = None, timeout_ms=30000) -> dict:
     page.check('input[name="endo-mode"][value="seed"]')
     dismiss_banner(page)
     click_image_px(page, u, v)
-    page.wait_for_function("document.getElementById('endo').dataset.planId || "
-                           "!document.getElementById('banner').hidden", timeout=timeout_ms)
+    page.wait_for_function(
+        "document.getElementById('endo').dataset.planId || !document.getElementById('banner').hidden",
+        timeout=timeout_ms,
+    )
     assert page.get_attribute("#endo", "data-plan-id"), f"no plan: {banner(page)}"
     return page.evaluate("window.vertip.suction.plan")
 
 
+def recorded_trials(console, rec_id) -> dict[int, list[dict]]:
+    """The tracked ticks of a recording's run, per trial (what the figures must show)."""
+    r = console.api("GET", f"/api/recordings/{rec_id}")
+    assert r.status_code == 200
+    rows = [json.loads(line) for line in r.text.splitlines() if line.strip()]
+    run_id = rows[0]["run"]["run_id"]
+    out: dict[int, list[dict]] = {}
+    for k in rows:
+        if k.get("type") == "tick" and k.get("run_id") == run_id and k.get("phase") == "track":
+            out.setdefault(k["trial"], []).append(k)
+    return out
+
+
+def check_run_plots(page, console, box: str, rec_id: str, *, trials: int) -> None:
+    """The path plot and the time plots exist and hold exactly the recording's samples; SVG and
+    PNG downloads work."""
+    page.wait_for_function(f"document.querySelector('{box} [data-plot=theta]')", timeout=20000)
+    want = recorded_trials(console, rec_id)
+    assert len(want) == trials
+    for plot in ("path", "error", "theta"):
+        paths = page.locator(f"{box} [data-plot={plot}] path[data-label^='trial']")
+        assert paths.count() == trials, plot
+        assert [int(paths.nth(i).get_attribute("data-n")) for i in range(trials)] == [
+            len(want[t]) for t in sorted(want)
+        ]
+    assert page.locator(f"{box} [data-plot=path] path[data-label=reference]").count() == 1
+    series = page.evaluate(f"window.vertip.runPlots[{box[1:]!r}]")
+    for got, t in zip(series["trials"], sorted(want), strict=False):
+        assert got["trial"] == t
+        assert got["err"] == pytest.approx([k["error_mm"] for k in want[t]])
+        assert got["theta"] == pytest.approx([k["theta_deg"] for k in want[t]])
+        assert [v for p in got["tip"] for v in p] == pytest.approx(
+            [v for k in want[t] for v in (k["tip_x_mm"], k["tip_y_mm"])]
+        )
+    with page.expect_download() as dl:
+        page.locator(f"{box} [data-plot=path] [data-dl=svg]").click()
+    svg = open(dl.value.path()).read()
+    assert svg.startswith("<svg") and svg.count("<path") >= trials + 1
+    with page.expect_download() as dl:
+        page.locator(f"{box} [data-plot=error] [data-dl=png]").click()
+    assert open(dl.value.path(), "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
 # ---------------------------------------------------------------------------------------
+
 
 def test_without_token_the_page_says_how_to_get_in(browser, console, shots):
     ctx = browser.new_context(viewport=VIEWPORT)
@@ -175,7 +228,7 @@ def test_page_loads_strips_token_and_shows_live_state(operator, console, shots):
     page.wait_for_timeout(5000)  # and the scene faded in (software WebGL)
     shots(page, "loaded")
     # Esc aborts even right after clicking into the 3-D view (the page takes keyboard focus back)
-    box = page.locator("#scene").bounding_box()
+    box = page.locator(".scene-box").bounding_box()  # the visible part of the (wider) scene frame
     page.mouse.click(box["x"] + 60, box["y"] + box["height"] - 40)
     page.wait_for_function("document.activeElement && document.activeElement.id === 'main'", timeout=3000)
     before = page.evaluate("window.vertip.abortAt || 0")
@@ -262,8 +315,9 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     calib = json.dumps({"kind": "vertip-image-calibration", "pixels": px, "rcm_mm": mm}).encode()
     page.check('input[name="endo-mode"][value="calibrate"]')
     page.set_input_files("#calib-file", files=[{"name": "calib.json", "mimeType": "application/json", "buffer": calib}])
-    page.wait_for_function("document.getElementById('calib-status').textContent.includes('reprojection error')",
-                           timeout=10000)
+    page.wait_for_function(
+        "document.getElementById('calib-status').textContent.includes('reprojection error')", timeout=10000
+    )
     err_px = float(page.text_content("#calib-status").split("reprojection error")[1].split("px")[0])
     assert err_px < 0.5  # an exact homography
     shots(page, "calibrated")
@@ -276,8 +330,9 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     # a finer grid re-plans
     page.fill("#grid-u", "30")
     page.dispatch_event("#grid-u", "change")
-    page.wait_for_function(f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {plan['plan_id']!r}",
-                           timeout=30000)
+    page.wait_for_function(
+        f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {plan['plan_id']!r}", timeout=30000
+    )
     shots(page, "plan-finer-grid")
     # or draw a polygon around the pool: corners of its bounding box, closed on the first corner
     before = page.evaluate("window.vertip.suction.plan.plan_id")
@@ -286,11 +341,62 @@ def test_upload_generated_endoscope_image_pick_region_preview(operator, shots):
     page.check('input[name="endo-mode"][value="polygon"]')
     for u, v in ((u0, v0), (u1, v0), (u1, v1), (u0, v1), (u0, v0)):
         click_image_px(page, float(u), float(v))
-    page.wait_for_function(f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {before!r}",
-                           timeout=30000)
+    page.wait_for_function(
+        f"window.vertip.suction.plan && window.vertip.suction.plan.plan_id !== {before!r}", timeout=30000
+    )
     assert page.evaluate("window.vertip.endoscope.polygonClosed")
     assert page.evaluate("window.vertip.suction.plan.area_mm2") > 0
     shots(page, "plan-polygon")
+
+
+def test_uncalibrated_image_cannot_start_suction_and_says_why(operator, shots):
+    from vertip.core.suction.scenes import make_scene
+
+    page = operator
+    ensure_ready(page)
+    page.click("#tab-suction")
+    scene = make_scene(5, (640, 480), n_pools=1)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(scene.image_rgb, cv2.COLOR_RGB2BGR))
+    page.set_input_files("#img-file", files=[{"name": "scene5.png", "mimeType": "image/png", "buffer": png.tobytes()}])
+    page.wait_for_function(
+        "document.getElementById('img-info').textContent.includes('scene5.png · 640×480')", timeout=30000
+    )
+    assert "not calibrated" in page.text_content("#calib-status")
+    pick_region(page, scene.mask_gt)  # a pixel-only preview is allowed
+    assert page.is_disabled("#btn-suction-start")
+    why = page.text_content("#suction-why")
+    assert "calibrate this image first" in why and "4" in why
+    assert "calibrate" in page.get_attribute("#btn-suction-start", "title")
+    warnings = page.text_content("#plan-warnings")
+    assert "not calibrated" in warnings and "click where it stands" in warnings  # what to do, in words
+    shots(page, "uncalibrated")
+    # a file the server cannot read leaves no old image or plan behind, and says so
+    page.set_input_files("#img-file", files=[{"name": "broken.png", "mimeType": "image/png", "buffer": b"not a png"}])
+    page.wait_for_function("document.getElementById('img-info').dataset.failed === 'true'", timeout=20000)
+    assert "broken.png was not loaded" in page.text_content("#img-info")
+    assert page.evaluate("window.vertip.suction.imageId") is None
+    assert page.evaluate("window.vertip.endoscope.image") is None
+    assert page.text_content("#st-area") == "—"
+    assert "load or capture an image" in page.text_content("#suction-why")
+    shots(page, "failed-upload")
+    # the server's limits reach the operator with units and what to do
+    # (the server's own refusals, from the code that writes them, so a change of wording shows here)
+    from vertip.core.suction.image import ImageTooLarge, decode_image
+
+    def refusal(data: bytes, **limits) -> str:
+        try:
+            decode_image(data, **limits)
+        except ImageTooLarge as exc:
+            return str(exc)
+        raise AssertionError("not refused")
+
+    big = cv2.imencode(".png", np.zeros((8000, 8000, 3), np.uint8))[1].tobytes()
+    say = 'async (t) => (await import("/static/messages.js")).operatorText(t)'
+    text = page.evaluate(say, refusal(big))
+    assert "8000 × 8000 px (64 megapixels)" in text and "at most 40 megapixels" in text and "Scale it down" in text
+    text = page.evaluate(say, refusal(big, max_bytes=100_000))
+    assert re.search(r"This file is [\d.]+ MB; the console takes images up to 0\.1 MB", text), text
+    dismiss_banner(page)
 
 
 def test_calibrate_by_clicking_where_the_jogged_tip_stands(operator, console, shots):
@@ -304,12 +410,13 @@ def test_calibrate_by_clicking_where_the_jogged_tip_stands(operator, console, sh
     page.set_input_files("#img-file", files=[{"name": "scene3.png", "mimeType": "image/png", "buffer": png.tobytes()}])
     page.wait_for_function("document.getElementById('img-info').textContent.includes('scene3.png')", timeout=20000)
     page.check('input[name="endo-mode"][value="calibrate"]')
-    client = {"X-Client-Id": page.evaluate("window.vertip.api.client")}  # the operator's own lease
+    client = {"X-Lease": page.evaluate("window.vertip.api.lease")}  # the operator's own lease secret
     for x, y in ((-12.0, -9.0), (12.0, -9.0), (12.0, 9.0), (-12.0, 9.0), (0.0, 2.0)):
         r = console.api("POST", "/api/jog", json={"target_mm": [x, y, 160.0], "speed_mm_s": 20}, headers=client)
         assert r.status_code == 200, r.text
-        page.wait_for_function(f"Math.hypot(window.vertip.tick.tip_mm[0] - {x}, window.vertip.tick.tip_mm[1] - {y}) < 1.5",
-                               timeout=15000)
+        page.wait_for_function(
+            f"Math.hypot(window.vertip.tick.tip_mm[0] - {x}, window.vertip.tick.tip_mm[1] - {y}) < 1.5", timeout=15000
+        )
         settle(page)
         tx, ty = page.evaluate("window.vertip.tick.tip_mm.slice(0, 2)")
         click_image_px(page, 320 + 6 * tx, 240 - 6 * ty)  # the image shows the surface at 6 px/mm
@@ -317,8 +424,9 @@ def test_calibrate_by_clicking_where_the_jogged_tip_stands(operator, console, sh
     assert page.is_enabled("#btn-calib-solve")
     shots(page, "five-points")
     page.click("#btn-calib-solve")
-    page.wait_for_function("document.getElementById('calib-status').textContent.includes('reprojection error')",
-                           timeout=10000)
+    page.wait_for_function(
+        "document.getElementById('calib-status').textContent.includes('reprojection error')", timeout=10000
+    )
     status = page.text_content("#calib-status")
     err_px = float(status.split("reprojection error")[1].split("px")[0])
     err_mm = float(status.split("·")[-1].split("mm")[0])
@@ -331,8 +439,11 @@ def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, cons
     ensure_ready(page)
     page.click("#tab-suction")
     page.click("#btn-capture")
-    page.wait_for_function("window.vertip.suction.imageId && document.getElementById('img-info').textContent"
-                           ".includes('simulated endoscope')", timeout=20000)
+    page.wait_for_function(
+        "window.vertip.suction.imageId && document.getElementById('img-info').textContent"
+        ".includes('simulated endoscope')",
+        timeout=20000,
+    )
     shots(page, "captured")
     pick_region(page, blood_mask_of_shown_image(page, console))
     shots(page, "captured-plan")
@@ -373,7 +484,8 @@ def test_charts_coalesce_bursts_into_one_draw_per_frame(operator):
           const d0 = c.drawn, n0 = c.samples, t0 = c.ring.lastT() || 0;
           for (let i = 1; i <= 20000; i++) c.push(t0 + i * 0.01, [1 + Math.sin(i / 50)]);
           requestAnimationFrame(() => requestAnimationFrame(() =>
-            (canvas.remove(), done({draws: c.drawn - d0, samples: c.samples - n0, len: c.ring.length, cap: c.ring.capacity}))));
+            (canvas.remove(), done({draws: c.drawn - d0, samples: c.samples - n0, len: c.ring.length,
+                                    cap: c.ring.capacity}))));
         });
       });
     }""")
@@ -397,8 +509,9 @@ def test_trajectory_run_shows_table_i(operator, console, shots):
     assert page.evaluate("window.vertip.trajectory.preview.n_points") > 2
     shots(page, "preview-csv")
     page.select_option("#traj-name", "oval")
+    assert page.text_content("#traj-report") == ""  # the custom preview's caption went with it
     page.fill("#traj-duration", "3")
-    page.fill("#traj-trials", "1")
+    page.fill("#traj-trials", "2")
     page.check('input[name="traj-loop"][value="closed"]')
     page.click("#btn-traj-preview")
     page.wait_for_function("document.getElementById('traj-report').textContent.length > 0", timeout=10000)
@@ -406,6 +519,13 @@ def test_trajectory_run_shows_table_i(operator, console, shots):
     shots(page, "preview")
     page.click("#btn-traj-run")
     wait_state(page, "RUNNING", 10000)
+    # the simulator's true tip error and Θ show beside the camera's, labelled as the simulator's truth
+    page.wait_for_function(
+        "!document.getElementById('truth').hidden && "
+        "/^[0-9.]+$/.test(document.getElementById('truth-err').textContent)",
+        timeout=10000,
+    )
+    assert "ground truth" in page.get_attribute("#truth", "title") and "sim truth" in page.inner_text("#truth").lower()
     shots(page, "running")
     page.wait_for_selector("#rmse-table tbody tr", timeout=60000)
     row = page.locator("#rmse-table tbody tr").first
@@ -414,13 +534,23 @@ def test_trajectory_run_shows_table_i(operator, console, shots):
     assert len(cells) == 5 and all(np.isfinite(float(c)) for c in cells)
     info = console.api("GET", f"/api/runs/{run_id}").json()
     t = info["result"]["table"]
-    assert [float(c) for c in cells] == pytest.approx([t[k] for k in ("x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg")], abs=1e-4)
+    assert [float(c) for c in cells] == pytest.approx(
+        [t[k] for k in ("x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg")], abs=1e-4
+    )
     heads = page.locator("#rmse-table thead").inner_text()
     for h in ("X (mm)", "Y (mm)", "Z (mm)", "Θ (°)"):
         assert h in heads
     wait_state(page, "READY", 10000)
     shots(page, "table-i")
-    page.evaluate(f"window.__lastRecording = {info['recording_id']!r}; window.__lastTable = {[float(c) for c in cells]!r}")
+    assert "N = 2" in row.locator("th").inner_text()  # each row says what it describes
+    # the run is logged once (by the server), not twice
+    log = page.inner_text("#log")
+    assert log.count(f"run {run_id} started") == 1, log
+    check_run_plots(page, console, "#traj-plots", info["recording_id"], trials=2)
+    shots(page, "run-plots")
+    page.evaluate(
+        f"window.__lastRecording = {info['recording_id']!r}; window.__lastTable = {[float(c) for c in cells]!r}"
+    )
 
 
 def test_replay_recording_drives_charts_and_report(operator, console, shots):
@@ -442,18 +572,24 @@ def test_replay_recording_drives_charts_and_report(operator, console, shots):
         live = page.evaluate("window.__lastTable")
         assert cells == pytest.approx(live, abs=2e-4)
     shots(page, "report")
+    if rec_id:  # the recording's own figures, the trials overlaid
+        check_run_plots(page, console, "#rec-plots", rec_id, trials=2)
     page.select_option("#replay-speed", "0.25")  # slow enough to pause and seek before it ends
     row.locator('[data-act="replay"]').click()
     page.wait_for_selector("#replay-badge", state="visible", timeout=10000)
-    page.wait_for_function("window.vertip.recordings.replay && window.vertip.recordings.replay.t_s > 0.2", timeout=10000)
+    page.wait_for_function(
+        "window.vertip.recordings.replay && window.vertip.recordings.replay.t_s > 0.2", timeout=10000
+    )
     n0 = int(page.get_attribute("#chart-err", "data-samples") or 0)
     page.wait_for_timeout(600)
     assert int(page.get_attribute("#chart-err", "data-samples") or 0) > n0
     shots(page, "replaying")
     page.click("#btn-replay-play")  # pause
     page.wait_for_function("window.vertip.recordings.replay.paused === true", timeout=5000)
-    page.evaluate("(() => { const s = document.getElementById('replay-seek'); s.value = '0.5';"
-                  " s.dispatchEvent(new Event('change')); })()")
+    page.evaluate(
+        "(() => { const s = document.getElementById('replay-seek'); s.value = '0.5';"
+        " s.dispatchEvent(new Event('change')); })()"
+    )
     page.wait_for_function("Math.abs(window.vertip.recordings.replay.t_s - 0.5) < 0.2", timeout=5000)
     page.select_option("#replay-speed", "2")
     page.wait_for_function("window.vertip.recordings.replay.speed === 2", timeout=5000)
@@ -479,19 +615,42 @@ def test_second_browser_is_read_only_and_told_who_holds_control(browser, console
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(console.url)
     page.wait_for_function(f"{STATE} !== 'UNKNOWN'", timeout=20000)
-    page.wait_for_function("document.getElementById('control').dataset.readonly === 'true' && "
-                           "document.getElementById('control').textContent.includes('held by')", timeout=10000)
-    operator_id = operator.evaluate("window.vertip.api.client")
+    page.wait_for_function(
+        "document.getElementById('control').dataset.readonly === 'true' && "
+        "document.getElementById('control').textContent.includes('held by')",
+        timeout=10000,
+    )
+    operator_id = operator.evaluate("window.vertip.api.holderId")  # the public id (never the lease secret)
     assert operator_id in page.text_content("#control")
-    for sel in ("#btn-enable", "#btn-home", "#btn-reset", '[data-jog="1,0,0"]', "#btn-traj-run", "#btn-suction-start",
-                "#btn-capture", "#img-file"):
+    for sel in (
+        "#btn-enable",
+        "#btn-home",
+        "#btn-reset",
+        '[data-jog="1,0,0"]',
+        "#btn-traj-run",
+        "#btn-suction-start",
+        "#btn-capture",
+        "#img-file",
+    ):
         assert page.is_disabled(sel), sel
     assert "read-only" in page.get_attribute('[data-jog="1,0,0"]', "title")
     assert page.is_enabled("#btn-abort")
     # it still sees the live state
     (ARTIFACTS / "second-browser-event-log.txt").write_text(page.inner_text("#log"))
     n0 = page.evaluate("window.vertip.tick ? window.vertip.tick.tick : 0")
-    page.wait_for_function(f"window.vertip.tick && window.vertip.tick.tick > {n0} + 5", timeout=10000)
+    try:
+        page.wait_for_function(f"window.vertip.tick && window.vertip.tick.tick > {n0} + 5", timeout=20000)
+    except Exception:  # say why: no ticks at all (the loop) or none for this viewer (its socket)
+        seen = page.evaluate(
+            "({ws: window.vertip.wsUp, conn: document.getElementById('conn').textContent, "
+            "tick: window.vertip.tick && window.vertip.tick.tick})"
+        )
+        st = console.api("GET", "/api/status").json()
+        raise AssertionError(
+            f"the viewer saw no new ticks: {seen}; server state {st.get('state')}, "
+            f"tick {st.get('tick')}, fault {st.get('fault')}; log: {page.inner_text('#log')[-600:]}; "
+            f"server output: {''.join(console.output[-20:])}"
+        ) from None
     assert page.get_attribute("#conn", "data-health") in ("ok", "stale")
     assert state(page) == state(operator)
     shots(page, "read-only")

@@ -3,6 +3,7 @@
 The server runs on a free port with a fixed token and a temporary recordings folder; its
 printed URL is read from stdout. Screenshots go to test-artifacts/ (gitignored).
 """
+
 from __future__ import annotations
 
 import os
@@ -21,8 +22,14 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts" / "web"
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 TOKEN = "web-test-token-0123456789"
 VIEWPORT = {"width": 1600, "height": 1000}
 
@@ -42,7 +49,7 @@ class Console:
         return httpx.request(method, self.base + path, headers=headers, timeout=10.0, **kw)
 
 
-def _reader(stream, q: "queue.Queue[str]", sink: list[str]) -> None:
+def _reader(stream, q: queue.Queue[str], sink: list[str]) -> None:
     for line in iter(stream.readline, ""):
         sink.append(line)
         q.put(line)
@@ -54,11 +61,23 @@ def start_console(tmp: Path, *extra: str, timeout_s: float = 60.0) -> Console:
     rec.mkdir(parents=True, exist_ok=True)
     for demo in sorted((ROOT / "recordings").glob("*.jsonl")):  # the shipped demo recording(s)
         shutil.copy(demo, rec / demo.name)
-    cmd = [sys.executable, "-u", "-m", "vertip.server.cli", "serve", "--port", "0", "--token", TOKEN,
-           "--recordings", str(rec), *extra]
+    cmd = [
+        sys.executable,
+        "-u",
+        "-m",
+        "vertip.server.cli",
+        "serve",
+        "--port",
+        "0",
+        "--token",
+        TOKEN,
+        "--recordings",
+        str(rec),
+        *extra,
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=str(tmp), env=env)
-    q: "queue.Queue[str]" = queue.Queue()
+    q: queue.Queue[str] = queue.Queue()
     out: list[str] = []
     threading.Thread(target=_reader, args=(proc.stdout, q, out), daemon=True).start()
     url = viser = None

@@ -4,6 +4,8 @@
 
 const TOKEN_KEY = "vertip.token";
 const CLIENT_KEY = "vertip.client_id";
+const LEASE_KEY = "vertip.lease"; // the control-lease secret: sent as X-Lease, shown nowhere
+const HOLDER_KEY = "vertip.lease_holder"; // our public holder id (what status shows)
 
 /** Read ?token= from the URL once, keep it in sessionStorage, remove it from the address bar. */
 export function takeToken(loc = window.location, hist = window.history) {
@@ -73,12 +75,23 @@ export class Api {
     this.client = client;
     this.name = name;
     this.onUnauthorized = null; // set by the app: called on any 401
+    this.lease = sessionStorage.getItem(LEASE_KEY); // per tab, survives a reload
+    this.holderId = sessionStorage.getItem(HOLDER_KEY);
+    this.streamId = null; // this tab's telemetry stream (from the socket's hello): replays play there only
   }
 
   headers(extra = {}) {
-    const h = { "X-Client-Id": this.client, ...extra };
+    const h = { ...extra };
     if (this.token) h.Authorization = `Bearer ${this.token}`;
+    if (this.lease) h["X-Lease"] = this.lease;
     return h;
+  }
+
+  setLease(secret, holderId) {
+    this.lease = secret || null;
+    this.holderId = secret ? holderId || null : null;
+    if (this.lease) { sessionStorage.setItem(LEASE_KEY, this.lease); sessionStorage.setItem(HOLDER_KEY, this.holderId || ""); }
+    else { sessionStorage.removeItem(LEASE_KEY); sessionStorage.removeItem(HOLDER_KEY); }
   }
 
   async request(method, path, { json, form, raw = false, timeoutMs = 10000 } = {}) {
@@ -118,9 +131,15 @@ export class Api {
   post(path, json = {}, o = {}) { return this.request("POST", path, { ...o, json }); }
 
   // --- control lease -------------------------------------------------------------------
-  acquire() { return this.post("/api/control/acquire", { client_id: this.client, name: this.name }); }
-  release() { return this.post("/api/control/release", { client_id: this.client }); }
-  heartbeat() { return this.post("/api/control/heartbeat", { client_id: this.client }, { timeoutMs: 2000 }); }
+  async acquire() {
+    const r = await this.post("/api/control/acquire", { client_id: "browser", name: this.name });
+    const id = r && r.holder ? r.holder.client_id : null;
+    if (r && r.lease) this.setLease(r.lease, id); // a new lease; null = our own lease renewed
+    else if (id) this.holderId = id;
+    return r;
+  }
+  async release() { try { return await this.post("/api/control/release", {}); } finally { this.setLease(null); } }
+  heartbeat() { return this.post("/api/control/heartbeat", {}, { timeoutMs: 2000 }); }
 
   /** Fetch a binary resource with the auth headers (for <img>/canvas or downloads). */
   async blob(path) {
@@ -177,6 +196,7 @@ export class Telemetry {
       this.lastMessageAt = performance.now();
       let msg;
       try { msg = JSON.parse(ev.data); } catch { return; }
+      if (msg && msg.type === "hello") this.api.streamId = msg.stream_id || null;
       this.onMessage(msg);
     };
     ws.onclose = (ev) => {
@@ -192,7 +212,16 @@ export class Telemetry {
     if (this.closed) return;
     const delay = Math.min(5000, 250 * 2 ** Math.min(this.attempts, 5));
     this.attempts += 1;
-    setTimeout(() => this.connect(), delay);
+    clearTimeout(this.retryTimer);
+    this.retryTimer = setTimeout(() => this.connect(), delay);
+  }
+
+  /** The server is back (REST answered): reconnect now instead of at the end of the back-off. */
+  reconnectNow() {
+    if (this.closed || this.ws) return;
+    clearTimeout(this.retryTimer);
+    this.attempts = 0;
+    this.connect();
   }
 
   send(obj) {
@@ -205,6 +234,7 @@ export class Telemetry {
 
   stop() {
     this.closed = true;
+    clearTimeout(this.retryTimer);
     if (this.ws) this.ws.close();
   }
 }

@@ -9,6 +9,10 @@ import { initJog } from "./jog.js";
 import { fmtNum, fmtVec } from "./util.js";
 import { holderName, leaseMethods } from "./lease.js";
 import { sceneMethods } from "./scene.js";
+import { connectionMethods } from "./connection.js";
+import { operatorText } from "./messages.js";
+import { initLayout } from "./layout.js";
+import { initRunPlots } from "./runplots.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -18,6 +22,7 @@ const GATES = {
   disable: { states: ["ENABLED", "READY", "PAUSED", "FAULT"], lease: true, why: "not while homing or running" },
   home: { states: ["ENABLED", "READY"], lease: true, why: "needs ENABLED or READY (enable first)" },
   reset: { states: ["FAULT"], lease: true, why: "only after a fault" },
+  reboot: { states: ["FAULT", "DISABLED"], lease: true, why: "only after a fault or when disabled" },
   pause: { states: ["RUNNING"], lease: true, why: "nothing is running" },
   resume: { states: ["PAUSED"], lease: true, why: "nothing is paused" },
   jog: { states: ["READY"], lease: true, why: "needs READY (home first; not during a run)" },
@@ -58,6 +63,8 @@ class Console {
   why(action) {
     const g = GATES[action];
     if (!g) return null;
+    const down = this.connWhy();
+    if (down) return down;
     if (g.lease && !this.haveControl) {
       return this.holder ? `read-only: control is held by ${holderName(this.holder)}` : "read-only: take control first";
     }
@@ -108,7 +115,7 @@ class Console {
 
   /** Show a failed request: the server's message verbatim, in the banner and the log. */
   error(err, what = "") {
-    const text = err && err.text ? err.text : String(err && err.message ? err.message : err);
+    const text = operatorText(err && err.text ? err.text : String(err && err.message ? err.message : err), err);
     const status = err && err.status ? ` [${err.status}]` : "";
     const msg = what ? `${what}: ${text}` : text;
     this.log("error", msg + status, { kind: err && err.kind });
@@ -169,14 +176,19 @@ class Console {
       }
       this.headerDirty = true;
       this.emit("status", s);
+      return "ok";
     } catch (e) {
       this.statusOk = false;
       this.headerDirty = true;
+      return e.status === 401 ? "refused" : e.status ? "ok" : "down"; // an HTTP answer means the server is there
     }
   }
 
   /** The fault stays on screen (its own banner) for as long as the robot is in FAULT. */
   setFault(f) {
+    const kindBefore = this.fault ? this.fault.kind : null;
+    this.fault = f || null;
+    if ((f ? f.kind : null) !== kindBefore) this.emit("gates"); // e.g. Reboot servos only for a servo fault
     const el = $("fault");
     const text = f ? `FAULT — ${f.kind ? f.kind + ": " : ""}${f.detail || ""}. Clear the cause, then press Reset.` : "";
     if (text !== el.textContent) el.textContent = text;
@@ -248,8 +260,8 @@ class Console {
     mode.dataset.mode = this.mode || "";
     mode.textContent = this.mode === "hardware" ? "HARDWARE" : this.mode === "sim" ? "simulator" : "—";
     conn.dataset.health = health;
-    conn.textContent = health === "ok" ? "live" : health === "stale" ? `stale ${(age / 1000).toFixed(1)} s` :
-      (this.statusOk ? "telemetry reconnecting" : "server unreachable");
+    conn.textContent = this.conn === "down" ? "SERVER UNREACHABLE" : health === "ok" ? "live" :
+      health === "stale" ? `stale ${(age / 1000).toFixed(1)} s` : (this.statusOk ? "telemetry reconnecting" : "server unreachable");
     const tt = this.tickTimes;
     const span = tt.length > 1 ? tt.at(-1)[1] - tt[0][1] : 0;
     const rate = span > 0 ? (tt.at(-1)[0] - tt[0][0]) / span : 0;
@@ -271,19 +283,33 @@ class Console {
     if (t) {
       $("err-now").textContent = fmtNum(t.error_mm, 2) + " mm";
       $("theta-now").textContent = fmtNum(t.theta_deg, 2) + "°";
+      const live = health === "ok";
+      $("live-err").textContent = live ? fmtNum(t.error_mm, 2) : "—";
+      $("live-theta").textContent = live ? fmtNum(t.theta_deg, 2) : "—";
+      const truth = t.truth; // simulator only, labelled as such
+      $("truth").hidden = !truth;
+      if (truth) {
+        $("truth-err").textContent = live && truth.error_mm != null ? fmtNum(truth.error_mm, 2) : "—";
+        $("truth-theta").textContent = live ? fmtNum(truth.theta_deg, 2) : "—";
+      }
     }
   }
 
   renderHint() {
     const parts = [];
-    for (const [id, action] of [["btn-enable", "enable"], ["btn-home", "home"], ["btn-reset", "reset"], ["btn-disable", "disable"]]) {
+    // A servo hardware error (overload, overheating) is latched in the servo: only a reboot clears it.
+    $("btn-reboot").hidden = !(this.state === "FAULT" && this.fault && this.fault.kind === "servo");
+    for (const [id, action] of [["btn-enable", "enable"], ["btn-home", "home"], ["btn-reset", "reset"], ["btn-disable", "disable"],
+      ["btn-reboot", "reboot"]]) {
       const r = this.gate($(id), action);
-      if (r && !r.startsWith("read-only") && action !== "disable") parts.push(`${$(id).textContent} ${this.whyShort(action)}`);
+      if (r && !$(id).hidden && !r.startsWith("read-only") && action !== "disable") parts.push(`${$(id).textContent} ${this.whyShort(action)}`);
     }
     const next = { DISABLED: "Next: Enable", ENABLED: "Next: Home", READY: "Ready: jog, plan suction or run a trajectory",
-      RUNNING: "Running — Pause or ABORT (Esc)", PAUSED: "Paused — Resume or ABORT", FAULT: "Fault — clear the cause, then Reset",
+      RUNNING: "Running — Pause or ABORT (Esc)", PAUSED: "Paused — Resume or ABORT",
+      FAULT: $("btn-reboot").hidden ? "Fault — clear the cause, then Reset" : "Servo error — Reboot servos, then Reset and Home",
       HOMING: "Homing…" }[this.state];
-    $("hint").textContent = [next, ...parts].filter(Boolean).join("  ·  ");
+    $("hint").textContent = this.conn === "down" ? "No connection to the console server — the page retries on its own" :
+      [next, ...parts].filter(Boolean).join("  ·  ");
   }
 
   /** POST a state request; the answer's state is used only if no newer tick has arrived. */
@@ -309,7 +335,7 @@ class Console {
   }
 }
 
-Object.assign(Console.prototype, leaseMethods, sceneMethods);
+Object.assign(Console.prototype, leaseMethods, sceneMethods, connectionMethods);
 
 function button(text, cls, onclick) {
   const b = document.createElement("button");
@@ -357,10 +383,14 @@ async function boot() {
   const app = new Console();
   window.vertip = app; // for debugging from the devtools console (and the browser tests)
   app.api = new Api({ token, name: `browser on ${navigator.platform || "unknown"}` });
-  app.api.onUnauthorized = (e) => {
+  app.initConnection();
+  app.onRefused = (e) => {
     forgetToken();
-    showGate(`The server refused the token: ${e.text}`);
+    console.warn("token refused:", e.text);
+    showGate("The console server did not accept this page's token; it was probably restarted with a new one. " +
+      "Open the address it printed, or paste the new token below. This page has stopped talking to the server.");
   };
+  app.api.onUnauthorized = (e) => app.refused(e);
   try {
     await app.api.get("/api/status", { timeoutMs: 5000 });
   } catch (e) {
@@ -393,6 +423,7 @@ async function boot() {
   act("btn-home", "/api/home", "Home");
   act("btn-reset", "/api/reset", "Reset");
   act("btn-disable", "/api/disable", "Disable");
+  act("btn-reboot", "/api/servos/reboot", "Reboot servos");
   $("btn-abort").addEventListener("click", () => app.abort("button"));
   window.addEventListener("keydown", (e) => {
     if (e.key === "Escape") { e.preventDefault(); app.abort("Esc key"); }
@@ -413,25 +444,28 @@ async function boot() {
       if (s.connected !== app.wsUp) {
         app.log(s.connected ? "info" : "warning", s.connected ? "telemetry connected" : `telemetry lost: ${s.lastError || "closed"}; reconnecting`, { kind: "link" });
       }
+      const lost = app.wsUp && !s.connected;
       app.wsUp = s.connected;
       app.headerDirty = true;
-      if (s.code === 4401 || s.code === 1008) app.pollStatus(); // may be a 401: pollStatus shows the gate
+      // the socket closing is the first sign of a dead server (or a refused token): ask now
+      if (lost || s.code === 4401 || s.code === 1008) app.pollNow();
     },
   });
 
+  initLayout(app);
   initJog(app);
   initSuction(app);
   initTrajectory(app);
   initRecordings(app);
+  initRunPlots(app);
 
   app.renderControl();
   app.renderHint();
   app.renderHeader();
   await app.acquireControl(false);
   app.telemetry.start();
-  await app.pollStatus();
-  setInterval(() => app.pollStatus(), 1000);
-  setInterval(() => app.heartbeat(), 250);
+  app.startPolling();
+  app.beatTimer = setInterval(() => app.heartbeat(), 250);
   window.addEventListener("pagehide", () => {
     if (!app.haveControl) return;
     fetch("/api/control/release", { method: "POST", keepalive: true, headers: { ...app.api.headers(), "Content-Type": "application/json" },

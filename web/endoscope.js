@@ -43,6 +43,12 @@ export class EndoscopeView {
     this.calib = [];
     this.redraw();
   }
+  /** No image (e.g. after a failed upload): the empty-canvas hint again. */
+  clear() {
+    this.image = null; this.overlay = null; this.size = null; this.seed = null;
+    this.polygon = []; this.polygonClosed = false; this.path = null; this.calib = []; this.tipPx = null;
+    this.redraw();
+  }
   setOverlay(bitmap) { this.overlay = bitmap; this.redraw(); }
   setPath(pathPx) { this.path = pathPx; this.redraw(); }
   setMode(mode) {

@@ -26,7 +26,7 @@ async function beat() {
   const t = setTimeout(() => ctl.abort(), 2000);
   try {
     const r = await fetch(cfg.url, { method: "POST", headers: cfg.headers, signal: ctl.signal,
-      body: JSON.stringify({ client_id: cfg.client_id }) });
+      body: "{}" }); // the lease secret travels in the X-Lease header
     const body = await r.json().catch(() => null);
     postMessage({ type: "beat", status: r.status, body });
   } catch (err) {

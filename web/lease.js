@@ -17,7 +17,7 @@ function button(text, cls, onclick) {
 
 export const leaseMethods = {
   setControl(holder) {
-    const mine = !!holder && holder.client_id === this.api.client;
+    const mine = !!holder && !!this.api.lease && holder.client_id === this.api.holderId;
     const changed = mine !== this.haveControl || JSON.stringify(holder) !== JSON.stringify(this.holder);
     this.holder = holder;
     if (mine !== this.haveControl) {
@@ -35,6 +35,11 @@ export const leaseMethods = {
     const el = $("control");
     el.dataset.readonly = String(!this.haveControl);
     el.textContent = "";
+    if (this.conn === "down") { // nothing about the lease can be known without the server
+      el.dataset.readonly = "true";
+      el.textContent = "Connection lost: control of the robot cannot be confirmed.";
+      return;
+    }
     if (this.haveControl) {
       el.textContent = "You have control of the robot.";
       const rel = button("Release control", "btn small subtle", () => this.releaseControl());
@@ -57,7 +62,7 @@ export const leaseMethods = {
     try {
       const r = await this.api.acquire();
       this.wantControl = true; // from now on, a lapsed lease is re-taken automatically
-      this.setControl(r && r.holder ? r.holder : { client_id: this.api.client, name: this.api.name });
+      this.setControl(r && r.holder ? r.holder : null);
     } catch (e) {
       if (e instanceof ApiError && e.status === 409) {
         this.wantControl = false; // someone else has it: never grab it back without being asked
@@ -82,8 +87,8 @@ export const leaseMethods = {
    *  worker (not throttled when the tab is hidden); REST from the page if workers fail. */
   heartbeat() {
     this.syncBeatWorker();
-    if (!this.haveControl) return;
-    const msg = { type: "heartbeat", client_id: this.api.client };
+    if (!this.haveControl || this.conn === "down" || this.stopped) return;
+    const msg = { type: "heartbeat", lease: this.api.lease };
     const sent = this.telemetry && this.telemetry.send(msg);
     if (this.beatWorker && this.workerAlive()) return;
     if (sent) {
@@ -116,17 +121,23 @@ export const leaseMethods = {
         const m = e.data;
         if (!m || m.type !== "beat") return;
         this.lastWorkerBeat = performance.now();
+        if (m.status === 401) { this.refused({ text: (m.body && m.body.detail) || "401 Unauthorized", status: 401 }); return; }
         if (m.status === 409 || (m.status === 200 && m.body && m.body.renewed === false)) {
           if (this.haveControl) this.log("warning", m.body && m.body.detail ? m.body.detail : "control lease lost", { kind: "lease" });
           this.setControl((m.body && m.body.holder) || null);
         }
       };
     }
-    const want = this.haveControl;
+    const want = this.haveControl && this.conn !== "down"; // no 4 Hz beats into a dead server
+    if (want && this.workerStarted && this.workerLease !== this.api.lease) { // a new lease: new headers
+      this.workerStarted = 0;
+      this.beatWorker.postMessage({ type: "stop" });
+    }
     if (want && !this.workerStarted) {
       this.workerStarted = performance.now();
+      this.workerLease = this.api.lease;
       this.beatWorker.postMessage({ type: "start", url: new URL("/api/control/heartbeat", window.location.href).toString(),
-        headers: { ...this.api.headers(), "Content-Type": "application/json" }, client_id: this.api.client, interval_ms: 250 });
+        headers: { ...this.api.headers(), "Content-Type": "application/json" }, interval_ms: 250 });
     } else if (!want && this.workerStarted) {
       this.workerStarted = 0;
       this.beatWorker.postMessage({ type: "stop" });

@@ -62,6 +62,7 @@ export function initRecordings(app) {
       rows.push([`${run.name || "run"} (N=${n})`, r.result.table]);
       if (n > 1) (r.result.per_trial || []).forEach((t, i) => rows.push([`  trial ${i + 1}`, t]));
     }
+    app.emit("report-shown", rec); // figures of this recording (runplots.js)
     if (!rows.length) tb.append(h("tr", {}, h("td", { colspan: "6" }, "no tracked trajectory samples in this recording")));
     for (const [label, t] of rows) {
       tb.append(h("tr", {}, h("th", { scope: "row" }, label),
@@ -72,7 +73,7 @@ export function initRecordings(app) {
   // ---- replay --------------------------------------------------------------------------
   async function startReplay(rec) {
     const speed = Number($("replay-speed").value) || 1;
-    const r = await app.call("Start replay", () => app.api.post("/api/replays", { recording_id: rec.id, speed }));
+    const r = await app.call("Start replay", () => app.api.post("/api/replays", { recording_id: rec.id, speed, ...(app.api.streamId ? { stream_id: app.api.streamId } : {}) }));
     if (!r) return;
     R.replay = { id: r.replay_id, rec, duration_s: r.duration_s || 0, paused: false, t_s: 0 };
     app.charts.err.clear(); app.charts.theta.clear();

@@ -1,6 +1,14 @@
 // The viser 3-D scene in an <iframe> (mixed into the Console).
 const $ = (id) => document.getElementById(id);
 
+/** Fallback camera (metres, viser's z-up world; the RCM at the origin, the work plane 0.17 m below). */
+export const SCENE_VIEW = {
+  initialCameraPosition: "0.134,-0.18,-0.016",
+  initialCameraLookAt: "0,0,-0.1",
+  initialCameraUp: "0,0,1",
+  hideViserLogo: "1",
+};
+
 export const sceneMethods = {
   setScene(url) {
     const msg = $("scene-msg");
@@ -34,12 +42,10 @@ export const sceneMethods = {
     if (u.hostname === here && (here === "127.0.0.1" || here === "localhost")) {
       u.hostname = here === "127.0.0.1" ? "localhost" : "127.0.0.1";
     }
-    // Frame the robot: the scene is in metres, RCM at the origin, the tube hanging below it;
-    // aimed a little to the right of it so viser's panel (top right) does not hide it.
+    // Frame the robot and the work plane (the server's URL normally carries this already; see
+    // server/scene.py SCENE_VIEW). viser's panel and notices sit outside the visible box (style.css).
     if (!u.searchParams.has("initialCameraPosition")) {
-      u.searchParams.set("initialCameraPosition", "0.26,-0.28,0.03");
-      u.searchParams.set("initialCameraLookAt", "0.032,0.024,-0.12");
-      u.searchParams.set("initialCameraUp", "0,0,1");
+      for (const [k, v] of Object.entries(SCENE_VIEW)) u.searchParams.set(k, v);
     }
     frame.src = u.toString();
     frame.addEventListener("load", () => { msg.hidden = true; }, { once: true });

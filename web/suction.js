@@ -3,6 +3,14 @@
 // start / pause / resume.
 import { EndoscopeView } from "./endoscope.js";
 import { fmtNum, fmtDuration, fmtVec, h, saveBlob } from "./util.js";
+import { checkImageFile, operatorText } from "./messages.js";
+
+// The server's defaults (ServerConfig.max_image_bytes, core.suction.image.decode_image max_pixels):
+// the page refuses bigger files up front in plain words; the server checks again.
+const MAX_IMAGE_BYTES = 25_000_000;
+const MAX_IMAGE_PIXELS = 40_000_000;
+const NOT_CALIBRATED = "calibrate this image first: choose \"calibrate\", jog the tip onto 4 or more well-spread " +
+  "spots and click where it stands each time, or load a saved calibration";
 
 export function initSuction(app) {
   const $ = (id) => document.getElementById(id);
@@ -19,25 +27,48 @@ export function initSuction(app) {
   // ---- image in ------------------------------------------------------------------------
   async function upload(file) {
     if (!file) return;
-    if (file.type && !/^image\/(png|jpeg)$/.test(file.type)) {
-      app.banner(`"${file.name}" is ${file.type || "not an image"}; choose a PNG or JPEG endoscope image.`, "warning");
-      return;
-    }
+    let local = null;
+    try { local = await createImageBitmap(file); } catch { /* the server decodes it (or says why not) */ }
+    const refusal = checkImageFile(file, { maxBytes: MAX_IMAGE_BYTES, maxPixels: MAX_IMAGE_PIXELS,
+      width: local ? local.width : NaN, height: local ? local.height : NaN });
+    if (refusal) { failedImage(file.name, refusal); return; }
     const form = new FormData();
     form.append("file", file, file.name);
     $("img-info").textContent = `uploading ${file.name} …`;
-    const r = await app.call("Upload image", () => app.api.request("POST", "/api/suction/image", { form, timeoutMs: 60000 }));
-    if (!r) { $("img-info").textContent = ""; return; }
-    let bmp;
-    try { bmp = await createImageBitmap(file); } catch { bmp = await fetchImage(r.image_id, false); }
+    delete $("img-info").dataset.failed;
+    let r = null, err = null;
+    try { r = await app.api.request("POST", "/api/suction/image", { form, timeoutMs: 60000 }); } catch (e) { err = e; }
+    if (!r) { app.error(err, "Upload image"); failedImage(file.name, operatorText(err.text || String(err), err)); return; }
+    let bmp = local;
+    if (!bmp) bmp = await fetchImage(r.image_id, false);
     setImage(r, bmp, `${file.name}`);
     app.log("info", `image ${r.image_id} uploaded (${r.width}×${r.height})`, { kind: "suction" });
   }
 
+  /** A failed upload/capture leaves no old image or plan behind and says what happened. */
+  function failedImage(name, why) {
+    S.imageId = null; S.size = null; S.calibrated = false; S.planId = null; S.plan = null; S.selection = null;
+    S.homography = null; S.homographyInv = null;
+    view.tipPx = null;
+    view.clear();
+    $("endo").dataset.imageId = "";
+    const info = $("img-info");
+    info.dataset.failed = "true";
+    info.classList.add("img-state");
+    info.textContent = `${name} was not loaded: ${why}${/[.!?]$/.test(why) ? "" : "."} No image is loaded now.`;
+    $("calib-status").textContent = "not calibrated — no image";
+    renderCalib(); renderPlan(); gates();
+  }
+
   async function capture() {
     $("img-info").textContent = "capturing …";
-    const r = await app.call("Capture endoscope", () => app.api.post("/api/suction/capture", {}, { timeoutMs: 20000 }));
-    if (!r) { $("img-info").textContent = ""; return; }
+    delete $("img-info").dataset.failed;
+    let r = null;
+    try { r = await app.api.post("/api/suction/capture", {}, { timeoutMs: 20000 }); } catch (e) {
+      app.error(e, "Capture endoscope");
+      failedImage("the endoscope frame", operatorText(e.text || String(e), e));
+      return;
+    }
     const bmp = await fetchImage(r.image_id, false);
     if (!bmp) return;
     setImage(r, bmp, "simulated endoscope");
@@ -63,7 +94,9 @@ export function initSuction(app) {
     view.tipPx = null;
     view.setImage(bmp, S.size);
     $("endo").dataset.imageId = r.image_id;
+    delete $("img-info").dataset.failed;
     $("img-info").textContent = `${label} · ${r.width}×${r.height} px · id ${r.image_id}`;
+    $("suction-result").hidden = true;
     $("calib-status").textContent = S.calibrated ? "calibrated by the simulator (known camera pose)" : "not calibrated — calibrate or load a calibration";
     renderCalib();
     renderPlan();
@@ -176,8 +209,9 @@ export function initSuction(app) {
       view.setPath(r.path_px || null);
       const ov = await fetchImage(S.imageId, true);
       if (seq === S.planSeq && ov) view.setOverlay(ov);
-      app.log("info", `suction plan ${r.plan_id}: ${fmtNum(r.area_mm2, 0)} mm², path ${fmtNum(r.path_length_mm, 0)} mm, ~${fmtDuration(r.est_time_s)}`, { kind: "suction" });
-      for (const w of r.warnings || []) app.log("warning", w, { kind: "suction plan" });
+      app.log("info", Number.isFinite(r.area_mm2) ? `suction plan ${r.plan_id}: ${fmtNum(r.area_mm2, 0)} mm², path ${fmtNum(r.path_length_mm, 0)} mm, ~${fmtDuration(r.est_time_s)}` :
+        `suction plan ${r.plan_id}: pixel preview only (the image is not calibrated, so no mm or time)`, { kind: "suction" });
+      for (const w of r.warnings || []) app.log("warning", operatorText(w), { kind: "suction plan" });
     } catch (e) {
       if (seq !== S.planSeq) return;
       S.planId = null; S.plan = null;
@@ -200,7 +234,7 @@ export function initSuction(app) {
     $("st-time").textContent = p ? fmtDuration(p.est_time_s) : "—";
     const ul = $("plan-warnings");
     ul.textContent = "";
-    for (const w of (p && p.warnings) || []) ul.append(h("li", {}, w));
+    for (const w of (p && p.warnings) || []) ul.append(h("li", {}, operatorText(w)));
     $("endo").dataset.planId = p ? p.plan_id : "";
   }
 
@@ -209,7 +243,8 @@ export function initSuction(app) {
     const flow = Number($("flow").value);
     const r = await app.call("Start suction", () => app.api.post("/api/suction/start",
       { plan_id: S.planId, flow_ml_min: flow, origin: "browser" }, { timeoutMs: 10000 }));
-    if (r) { app.log("info", `suction run ${r.run_id} started`, { kind: "suction" }); S.runId = r.run_id; }
+    // (the server logs the run start itself)
+    if (r) { S.runId = r.run_id; S.runRecording = r.recording_id || null; S.runImage = view.image; S.runSeen = false; }
   });
   const pause = () => app.command("/api/pause", "Pause");
   const resume = () => app.command("/api/resume", "Resume");
@@ -226,7 +261,8 @@ export function initSuction(app) {
     fileLabel.classList.toggle("disabled", !!img);
     fileLabel.title = img ? `Choose image: ${img}` : "";
     $("calib-file").disabled = !!img;
-    const noPlan = !S.imageId ? "load or capture an image, then pick a region" : !S.planId ? "pick a region to plan a path first" : null;
+    const noPlan = !S.imageId ? "load or capture an image, then pick a region" : !S.calibrated ? NOT_CALIBRATED :
+      !S.planId ? "pick a region to plan a path first" : null;
     const r = app.gate($("btn-suction-start"), "run", app.why("run") || noPlan);
     app.gate($("btn-pause"), "pause"); app.gate($("btn-resume"), "resume");
     app.gate($("btn-pause-2"), "pause"); app.gate($("btn-resume-2"), "resume");
@@ -248,7 +284,32 @@ export function initSuction(app) {
     const mine = run && (run.kind === "suction" || (S.runId && run.run_id === S.runId));
     bar.hidden = !mine;
     if (mine) bar.value = run.progress || 0;
+    if (mine && S.runId && run.run_id === S.runId) S.runSeen = true;
+    else if (S.runId && S.runSeen && !mine) suctionEnded(S.runId);
   });
+
+  /** After a suction run: the field before and after, and the figures of its recording. */
+  async function suctionEnded(runId) {
+    S.runId = null; S.runSeen = false;
+    let info = null;
+    try { info = await app.api.get(`/api/runs/${encodeURIComponent(runId)}`); } catch { /* plots need its recording id */ }
+    const recId = (info && info.recording_id) || S.runRecording;
+    $("suction-result").hidden = false;
+    $("suction-result-name").textContent = `${runId}${info ? ` · ${info.state}` : ""}` +
+      (info && info.suction && Number.isFinite(info.suction.fraction_removed) ? ` · ${(100 * info.suction.fraction_removed).toFixed(0)} % removed` : "");
+    drawField($("field-before"), S.runImage);
+    drawField($("field-after"), null, "capturing …");
+    if (recId) app.emit("suction-done", { run_id: runId, recording_id: recId });
+    if (app.why("image")) { drawField($("field-after"), null, `no image after: ${app.why("image")}`); return; }
+    try {
+      const r = await app.api.post("/api/suction/capture", {}, { timeoutMs: 20000 });
+      const blob = await app.api.blob(`/api/suction/image/${encodeURIComponent(r.image_id)}`);
+      drawField($("field-after"), await createImageBitmap(blob));
+      $("field-after").dataset.imageId = r.image_id;
+    } catch (e) {
+      drawField($("field-after"), null, `no image after the run: ${e.text || e.message}`);
+    }
+  }
 }
 
 function invert3(m) {
@@ -265,4 +326,21 @@ function project(m, x, y) {
   const w = m[2][0] * x + m[2][1] * y + m[2][2];
   if (!Number.isFinite(w) || Math.abs(w) < 1e-12) return null;
   return [(m[0][0] * x + m[0][1] * y + m[0][2]) / w, (m[1][0] * x + m[1][1] * y + m[1][2]) / w];
+}
+
+function drawField(canvas, bmp, text = "") {
+  const dpr = window.devicePixelRatio || 1, w = canvas.clientWidth || 200, hh = canvas.clientHeight || 150;
+  canvas.width = Math.round(w * dpr); canvas.height = Math.round(hh * dpr);
+  const g = canvas.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.fillStyle = "#1d2530"; g.fillRect(0, 0, w, hh);
+  if (bmp) {
+    const s = Math.min(w / bmp.width, hh / bmp.height);
+    g.drawImage(bmp, (w - bmp.width * s) / 2, (hh - bmp.height * s) / 2, bmp.width * s, bmp.height * s);
+    canvas.dataset.drawn = "1";
+  } else {
+    g.fillStyle = "#c9d3de"; g.font = "12px system-ui, sans-serif"; g.textAlign = "center";
+    g.fillText(text, w / 2, hh / 2);
+    delete canvas.dataset.drawn;
+  }
 }

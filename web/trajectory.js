@@ -24,7 +24,10 @@ export function initTrajectory(app) {
     const d = T.info && T.info.default_durations_s && T.info.default_durations_s[sel.value];
     if (d) $("traj-duration").value = d;
   }
-  sel.addEventListener("change", () => { setDefaultDuration(); T.preview = null; draw(); gates(); });
+  // A preview describes one request: any change of trajectory or duration drops it (and its caption).
+  const dropPreview = () => { T.preview = null; $("traj-report").textContent = ""; draw(); gates(); };
+  sel.addEventListener("change", () => { setDefaultDuration(); dropPreview(); });
+  $("traj-duration").addEventListener("change", dropPreview);
 
   $("traj-csv").addEventListener("change", async (e) => {
     const f = e.target.files[0];
@@ -68,7 +71,8 @@ export function initTrajectory(app) {
     T.runId = r.run_id;
     T.trace = [];
     T.runName = body.name;
-    app.log("info", `run ${r.run_id} started: ${body.name}, ${body.trials} trial(s), ${body.loop} loop`, { kind: "run" });
+    // (the server logs "run … started" itself; the page does not log it a second time)
+    if (!T.preview || T.preview.name !== body.name) $("traj-report").textContent = `running ${body.name}; press Preview to see its path report`;
     poll();
   });
 
@@ -84,7 +88,10 @@ export function initTrajectory(app) {
         if (["done", "aborted", "fault"].includes(info.state)) {
           T.runId = null;
           if (info.state === "done" && info.result) addRow(info);
-          else app.log(info.state === "fault" ? "error" : "warning", `run ${info.run_id} ${info.state}`, { kind: "run" });
+          else {
+            app.log(info.state === "fault" ? "error" : "warning", `run ${info.run_id} ${info.state}`, { kind: "run" });
+            app.emit("run-done", info); // plots of what was recorded up to the end
+          }
           break;
         }
         await sleep(400);
@@ -102,15 +109,18 @@ export function initTrajectory(app) {
   function addRow(info) {
     const t = info.result.table || {};
     const tb = $("rmse-table").tBodies[0];
-    const label = `(${LETTERS[T.rows % 26]}) ${info.name}`;
+    const n = info.result.n_trials || info.trials;
+    const label = `(${LETTERS[T.rows % 26]}) ${info.name} · N = ${n} · ${info.loop || ""} loop`;
     T.rows++;
     const tr = h("tr", { "data-run-id": info.run_id },
       h("th", { scope: "row" }, label),
       ...["x_mm", "y_mm", "z_mm", "norm_mm", "theta_deg"].map((k) => h("td", {}, fmtNum(t[k], 4))));
     tb.prepend(tr);
-    $("rmse-caption").textContent = `RMSE of measured tip trajectories (N = ${info.trials} trial${info.trials > 1 ? "s" : ""}, ${info.loop || ""} loop${info.result.n_samples ? `, ${info.result.n_samples} samples` : ""})`;
+    tr.title = `${info.run_id}: ${n} trial(s), ${info.loop} loop${info.result.n_samples ? `, ${info.result.n_samples} samples per trial` : ""}, recording ${info.recording_id}`;
+    $("rmse-caption").textContent = "RMSE of the measured tip trajectories, one row per run (newest first; trials N and loop in each row)";
     $("rmse").hidden = false;
     app.log("info", `run ${info.run_id} done: ‖p‖ RMSE ${fmtNum(t.norm_mm, 2)} mm, Θ ${fmtNum(t.theta_deg, 2)}°`, { kind: "run" });
+    app.emit("run-done", info);
   }
 
   // ---- drawing: top view, x right, y up ------------------------------------------------

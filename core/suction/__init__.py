@@ -9,11 +9,10 @@ Public entry points (the server calls these):
 - ``pool_from_image_mask / make_pool / step_pool / render_top_view`` (pool model for the simulator)
 - ``simulate_suction(plan, pool)`` (a pure ideal-tip run: fraction removed, time in depth band)
 """
-from .homography import (CalibrationRequiredError, PlaneHomography, fit_homography, homography_from_pose,
-                         top_view_pose)
+
+from .homography import CalibrationRequiredError, PlaneHomography, fit_homography, homography_from_pose, top_view_pose
 from .image import as_rgb_uint8, decode_image
-from .level import (LevelSetpoint, liquid_height_mm, surface_fall_rate_mm_s, time_to_empty_s,
-                    tip_depth_setpoint)
+from .level import LevelSetpoint, liquid_height_mm, surface_fall_rate_mm_s, time_to_empty_s, tip_depth_setpoint
 from .plan import ClipReport, SuctionPlan, plan_suction
 from .planning import CoveragePath, coverage_fraction, plan_coverage
 from .pool import PoolState, make_pool, pool_from_image_mask, render_top_view, step_pool
@@ -22,10 +21,36 @@ from .segmentation import METHODS, SegmentParams, iou, segment_blood
 from .sim import SimResult, simulate_suction
 
 __all__ = [
-    "CalibrationRequiredError", "PlaneHomography", "fit_homography", "homography_from_pose", "top_view_pose",
-    "as_rgb_uint8", "decode_image", "LevelSetpoint", "liquid_height_mm", "surface_fall_rate_mm_s",
-    "time_to_empty_s", "tip_depth_setpoint", "ClipReport", "SuctionPlan", "plan_suction", "CoveragePath",
-    "coverage_fraction", "plan_coverage", "Polygon", "Seed", "select_region", "METHODS", "SegmentParams",
-    "iou", "segment_blood", "PoolState", "make_pool", "pool_from_image_mask", "render_top_view", "step_pool",
-    "SimResult", "simulate_suction",
+    "CalibrationRequiredError",
+    "PlaneHomography",
+    "fit_homography",
+    "homography_from_pose",
+    "top_view_pose",
+    "as_rgb_uint8",
+    "decode_image",
+    "LevelSetpoint",
+    "liquid_height_mm",
+    "surface_fall_rate_mm_s",
+    "time_to_empty_s",
+    "tip_depth_setpoint",
+    "ClipReport",
+    "SuctionPlan",
+    "plan_suction",
+    "CoveragePath",
+    "coverage_fraction",
+    "plan_coverage",
+    "Polygon",
+    "Seed",
+    "select_region",
+    "METHODS",
+    "SegmentParams",
+    "iou",
+    "segment_blood",
+    "PoolState",
+    "make_pool",
+    "pool_from_image_mask",
+    "render_top_view",
+    "step_pool",
+    "SimResult",
+    "simulate_suction",
 ]

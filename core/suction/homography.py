@@ -3,9 +3,11 @@
 Plane coordinates are RCM-frame (x, y) in mm on the work plane z = const (+z toward the
 surface). ``H`` maps homogeneous image pixels (u, v, 1) to plane (x, y, 1).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -37,6 +39,7 @@ class PlaneHomography:
 
     @property
     def H_inv(self) -> np.ndarray:
+        """(3, 3) inverse map: work-plane (x, y, 1) RCM mm -> image (u, v, 1) px."""
         return np.linalg.inv(self.H)
 
     def to_plane(self, uv: np.ndarray) -> np.ndarray:
@@ -47,12 +50,18 @@ class PlaneHomography:
         """(N, 2) plane mm -> (N, 2) pixels."""
         return apply_h(self.H_inv, xy_mm)
 
-    def scaled_image(self, sxy: float | tuple[float, float]) -> "PlaneHomography":
+    def scaled_image(self, sxy: float | tuple[float, float]) -> PlaneHomography:
         """Same mapping for the image resized by ``sxy`` (pixel centres at integers in both)."""
-        sx, sy = (sxy, sxy) if np.isscalar(sxy) else sxy
+        # np.isscalar also takes numpy scalars; its TypeGuard would widen sx, sy to every scalar type
+        sx, sy = cast(tuple[float, float], (sxy, sxy) if np.isscalar(sxy) else sxy)
         a = np.array([[1 / sx, 0, 0.5 / sx - 0.5], [0, 1 / sy, 0.5 / sy - 0.5], [0, 0, 1.0]])
-        return PlaneHomography(self.H @ a, self.rms_px * float(np.sqrt(sx * sy)), self.rms_mm,
-                               self.max_px * float(np.sqrt(sx * sy)), self.n_points)
+        return PlaneHomography(
+            self.H @ a,
+            self.rms_px * float(np.sqrt(sx * sy)),
+            self.rms_mm,
+            self.max_px * float(np.sqrt(sx * sy)),
+            self.n_points,
+        )
 
     def mm_per_px(self, uv: np.ndarray) -> np.ndarray:
         """Local linear scale (sqrt of the Jacobian determinant) at pixels ``uv``, mm/px."""
@@ -60,10 +69,13 @@ class PlaneHomography:
         e = 0.5
         dx = self.to_plane(uv + [e, 0]) - self.to_plane(uv - [e, 0])
         dy = self.to_plane(uv + [0, e]) - self.to_plane(uv - [0, e])
-        return np.sqrt(np.abs(dx[:, 0] * dy[:, 1] - dx[:, 1] * dy[:, 0])) / (2 * e)
+        return np.asarray(np.sqrt(np.abs(dx[:, 0] * dy[:, 1] - dx[:, 1] * dy[:, 0])) / (2 * e))
 
 
 def apply_h(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply homography ``h`` to (N, 2) points, returning (N, 2) (units of its target side).
+
+    Raises InvalidInputError on a non-(N, 2) input or a point mapped to infinity."""
     p = np.asarray(pts, float)
     if p.ndim != 2 or p.shape[1] != 2:
         raise InvalidInputError(f"points must be (N, 2), got shape {p.shape}")
@@ -71,7 +83,7 @@ def apply_h(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
     w = q[:, 2:3]
     if np.any(np.abs(w) < 1e-12):
         raise InvalidInputError("point maps to infinity (on the horizon line of the homography)")
-    return q[:, :2] / w
+    return np.asarray(q[:, :2] / w)
 
 
 def _normaliser(p: np.ndarray) -> np.ndarray:
@@ -113,12 +125,14 @@ def fit_homography(image_px: np.ndarray, plane_mm: np.ndarray) -> PlaneHomograph
     hom = PlaneHomography(h)
     err_mm = np.linalg.norm(hom.to_plane(a) - b, axis=1)
     err_px = np.linalg.norm(hom.to_image(b) - a, axis=1)
-    return PlaneHomography(hom.H, float(np.sqrt(np.mean(err_px ** 2))), float(np.sqrt(np.mean(err_mm ** 2))),
-                           float(err_px.max()), n)
+    return PlaneHomography(
+        hom.H, float(np.sqrt(np.mean(err_px**2))), float(np.sqrt(np.mean(err_mm**2))), float(err_px.max()), n
+    )
 
 
-def homography_from_pose(intrinsics: Intrinsics, R_cam_from_rcm: np.ndarray, t_cam_from_rcm_mm: np.ndarray,
-                         plane_z_mm: float) -> PlaneHomography:
+def homography_from_pose(
+    intrinsics: Intrinsics, R_cam_from_rcm: np.ndarray, t_cam_from_rcm_mm: np.ndarray, plane_z_mm: float
+) -> PlaneHomography:
     """From a pinhole camera whose pose maps RCM points into camera coordinates:
     X_cam = R X_rcm + t. Plane points (x, y, z0) project with K [r1 r2 z0 r3 + t]."""
     r = np.asarray(R_cam_from_rcm, float)
@@ -129,8 +143,9 @@ def homography_from_pose(intrinsics: Intrinsics, R_cam_from_rcm: np.ndarray, t_c
     return PlaneHomography(np.linalg.inv(plane_to_img))
 
 
-def top_view_pose(height_mm: float, plane_z_mm: float, centre_mm: tuple[float, float] = (0.0, 0.0),
-                  yaw_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def top_view_pose(
+    height_mm: float, plane_z_mm: float, centre_mm: tuple[float, float] = (0.0, 0.0), yaw_rad: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(R_cam_from_rcm, t) of a camera looking along +z (down at the surface) from
     ``height_mm`` above the plane, centred on ``centre_mm``; image x follows RCM x at yaw 0."""
     if height_mm <= 0:

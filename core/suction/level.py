@@ -4,6 +4,7 @@ falls at Q / A; the tip is kept a set depth under it and never closer than a mar
 RCM frame, +z toward the surface: the tissue floor is at ``work_plane_z_mm``; liquid of height
 h above it has its surface at z = work_plane_z_mm - h; "deeper" means larger z.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,6 +26,7 @@ def _pos(name: str, v: float, allow_zero: bool = False) -> float:
 
 
 def flow_mm3_s(flow_ml_min: float) -> float:
+    """Pump flow ml/min -> mm^3/s; raises InvalidInputError unless > 0 and finite."""
     return _pos("flow_ml_min", flow_ml_min) * ML_MIN_TO_MM3_S
 
 
@@ -38,8 +40,9 @@ def time_to_empty_s(area_mm2: float, liquid_height_mm: float, flow_ml_min: float
     return _pos("liquid_height_mm", liquid_height_mm, True) / surface_fall_rate_mm_s(area_mm2, flow_ml_min)
 
 
-def liquid_height_mm(initial_height_mm: float, area_mm2: float, elapsed_s: float,
-                     flow_ml_min: float = DEFAULT_FLOW_ML_MIN) -> float:
+def liquid_height_mm(
+    initial_height_mm: float, area_mm2: float, elapsed_s: float, flow_ml_min: float = DEFAULT_FLOW_ML_MIN
+) -> float:
     """h(t) = max(0, h0 - Q t / A)."""
     h0 = _pos("initial_height_mm", initial_height_mm, True)
     t = _pos("elapsed_s", elapsed_s, True)
@@ -57,9 +60,16 @@ class LevelSetpoint:
     floor_limited: bool  # True when the floor margin, not the depth, decides tip_z_mm
 
 
-def tip_depth_setpoint(*, work_plane_z_mm: float, initial_height_mm: float, area_mm2: float, elapsed_s: float,
-                       flow_ml_min: float = DEFAULT_FLOW_ML_MIN, depth_mm: float = DEFAULT_DEPTH_MM,
-                       floor_margin_mm: float = DEFAULT_FLOOR_MARGIN_MM) -> LevelSetpoint:
+def tip_depth_setpoint(
+    *,
+    work_plane_z_mm: float,
+    initial_height_mm: float,
+    area_mm2: float,
+    elapsed_s: float,
+    flow_ml_min: float = DEFAULT_FLOW_ML_MIN,
+    depth_mm: float = DEFAULT_DEPTH_MM,
+    floor_margin_mm: float = DEFAULT_FLOOR_MARGIN_MM,
+) -> LevelSetpoint:
     """RCM z that keeps the tip ``depth_mm`` under the falling surface, never deeper than
     ``work_plane_z_mm - floor_margin_mm`` (the tissue is at work_plane_z_mm)."""
     zp = float(work_plane_z_mm)
@@ -72,5 +82,6 @@ def tip_depth_setpoint(*, work_plane_z_mm: float, initial_height_mm: float, area
     want = surface + d
     floor = zp - m
     tip = min(want, floor)
-    return LevelSetpoint(tip_z_mm=tip, surface_z_mm=surface, liquid_height_mm=h,
-                         immersion_mm=tip - surface, floor_limited=want > floor)
+    return LevelSetpoint(
+        tip_z_mm=tip, surface_z_mm=surface, liquid_height_mm=h, immersion_mm=tip - surface, floor_limited=want > floor
+    )

@@ -14,9 +14,11 @@ Raster coordinates are continuous (x, y) = (column, row); pixel j spans [j, j + 
    dilated by ``tol`` and inside ``hard``) falls back to PCHIP, then to the straight line, and
    where even that leaves it, to the shortest 4-connected route through allowed raster pixels.
 """
+
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -52,7 +54,7 @@ def _cell_means(img: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
     ph, pw = int(round(u * ch)), int(round(v * cw))
     padded = np.zeros((max(ph, h), max(pw, w)), np.float32)
     padded[:h, :w] = img
-    return cv2.resize(padded[:ph, :pw], (v, u), interpolation=cv2.INTER_AREA)
+    return np.asarray(cv2.resize(padded[:ph, :pw], (v, u), interpolation=cv2.INTER_AREA))
 
 
 def pixelise(mask: np.ndarray, cell: tuple[float, float], min_fill: float = 1e-6) -> np.ndarray:
@@ -84,7 +86,7 @@ def row_runs(grid: np.ndarray) -> list[tuple[int, int, int]]:
     for r in range(grid.shape[0]):
         row = np.concatenate([[0], grid[r].astype(np.int8), [0]])
         d = np.diff(row)
-        for c0, c1 in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1):
+        for c0, c1 in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1, strict=False):
             runs.append((r, int(c0), int(c1)))
     return runs
 
@@ -92,8 +94,9 @@ def row_runs(grid: np.ndarray) -> list[tuple[int, int, int]]:
 def _bfs(grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]]:
     """Shortest 8-connected route over occupied cells (both ends included)."""
     u, v = grid.shape
-    prev = {start: None}
+    prev: dict[tuple[int, int], tuple[int, int] | None] = {start: None}
     q = deque([start])
+    cur: tuple[int, int] | None
     while q:
         cur = q.popleft()
         if cur == goal:
@@ -107,14 +110,15 @@ def _bfs(grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> lis
                     q.append(n)
     if goal not in prev:
         return [start, goal]
-    path, cur = [], goal
+    path: list[tuple[int, int]] = []
+    cur = goal
     while cur is not None:
         path.append(cur)
         cur = prev[cur]
     return path[::-1]
 
 
-def _grid_route(allowed: np.ndarray, start: tuple[int, int], goal: tuple[int, int]):
+def _grid_route(allowed: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]] | None:
     """Shortest 4-connected pixel route over ``allowed`` (Dijkstra), or None."""
     h, w = allowed.shape
     if not (0 <= start[0] < h and 0 <= start[1] < w and 0 <= goal[0] < h and 0 <= goal[1] < w):
@@ -191,7 +195,11 @@ class _Checker:
         return bool(self.excursion(a + t * (b - a)).max() <= self.tol)
 
 
-def boustrophedon(grid: np.ndarray, centre, ok) -> tuple[list[tuple[int, int]], list[int]]:
+def boustrophedon(
+    grid: np.ndarray,
+    centre: Callable[[tuple[int, int]], np.ndarray],
+    ok: Callable[[np.ndarray, np.ndarray], bool],
+) -> tuple[list[tuple[int, int]], list[int]]:
     """Cell order and piece index (-1 = transit into the cell) over all occupied cells.
 
     ``centre(cell) -> (x, y)`` and ``ok(p, q) -> bool`` (segment stays inside) come from the caller.
@@ -207,33 +215,41 @@ def boustrophedon(grid: np.ndarray, centre, ok) -> tuple[list[tuple[int, int]], 
     piece_of: list[int] = []
     piece_no = -1
     cur: tuple[int, int] | None = None
+    cur_run = -1  # the run `cur` ends (set with it)
     vdir = 1
     current_label = -1
 
-    def ends(k):
+    def ends(k: int) -> tuple[tuple[int, int], tuple[int, int]]:
         r, c0, c1 = runs[k]
         return (r, c0), (r, c1)
 
-    def dist2(a, b):
+    def dist2(a: tuple[int, int], b: tuple[int, int]) -> int:
         return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2
+
+    def nearest(ks: list[int], p: tuple[int, int]) -> int:
+        """The first run of ``ks`` with an end nearest cell ``p``."""
+        return min(ks, key=lambda k: min(dist2(p, e) for e in ends(k)))
 
     while unvisited:
         nxt = None
         if cur is not None:
             for dv in (vdir, -vdir):  # a run in the next row touching the current run
                 r, c0, c1 = runs[cur_run]
-                cands = [k for k in by_row.get(r + dv, ()) if k in unvisited
-                         and runs[k][1] <= c1 + 1 and runs[k][2] >= c0 - 1]
+                cands = [
+                    k
+                    for k in by_row.get(r + dv, ())
+                    if k in unvisited and runs[k][1] <= c1 + 1 and runs[k][2] >= c0 - 1
+                ]
                 if cands:
-                    nxt = min(cands, key=lambda k: min(dist2(cur, e) for e in ends(k)))
+                    nxt = nearest(cands, cur)
                     vdir = dv
                     break
             if nxt is None:  # same piece, nearest unvisited run
                 same = [k for k in unvisited if run_piece[k] == current_label]
                 if same:
-                    nxt = min(same, key=lambda k: min(dist2(cur, e) for e in ends(k)))
+                    nxt = nearest(same, cur)
         new_piece = nxt is None
-        if new_piece:
+        if nxt is None:  # new_piece (spelled so that nxt is an int after it)
             # Enter a new piece at its top or bottom row, whichever end is nearest.
             top = {run_piece[k]: runs[k][0] for k in sorted(unvisited, key=lambda k: -runs[k][0])}
             bot = {run_piece[k]: runs[k][0] for k in sorted(unvisited, key=lambda k: runs[k][0])}
@@ -241,7 +257,7 @@ def boustrophedon(grid: np.ndarray, centre, ok) -> tuple[list[tuple[int, int]], 
             if cur is None:
                 nxt = min(pool, key=lambda k: (runs[k][0], runs[k][1]))
             else:
-                nxt = min(pool, key=lambda k: min(dist2(cur, e) for e in ends(k)))
+                nxt = nearest(pool, cur)
             current_label = run_piece[nxt]
             piece_no += 1
             vdir = 1 if runs[nxt][0] == top[current_label] else -1
@@ -283,16 +299,21 @@ def _smooth(knots: np.ndarray, checker: _Checker, step: float) -> tuple[np.ndarr
             if checker.excursion(pts).max() > checker.tol:
                 # Straight line, bisected through the region where even that leaves it.
                 corners = [knots[i]] + checker.safe_polyline(knots[i], knots[i + 1])
-                pts = np.vstack([np.linspace(p0, p1, max(2, int(np.ceil(np.linalg.norm(p1 - p0) / step)) + 1))[1:]
-                                 for p0, p1 in zip(corners[:-1], corners[1:])])
+                pts = np.vstack(
+                    [
+                        np.linspace(p0, p1, max(2, int(np.ceil(np.linalg.norm(p1 - p0) / step)) + 1))[1:]
+                        for p0, p1 in zip(corners[:-1], corners[1:], strict=False)
+                    ]
+                )
                 n_l += 1
                 n_p -= 1
         out.append(pts)
     return np.vstack(out), len(knots) - 1, n_p, n_l
 
 
-def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
-                  hard: np.ndarray | None = None, smooth: bool = True) -> CoveragePath:
+def plan_coverage(
+    region: np.ndarray, cell: tuple[float, float], tol: float, *, hard: np.ndarray | None = None, smooth: bool = True
+) -> CoveragePath:
     """Boustrophedon over ``region`` (bool raster) with cells of ``cell`` = (h, w) raster units.
 
     ``tol``: how far (raster units) the path may stray outside the region (the footprint radius).
@@ -311,8 +332,8 @@ def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
     # over the blood they are meant to suck rather than over the tissue beside it.
     cents = cell_centroids(region, (ch, cw))
 
-    def centre(rc):
-        return cents[rc[0], rc[1]]
+    def centre(rc: tuple[int, int]) -> np.ndarray:
+        return np.asarray(cents[rc[0], rc[1]])
 
     order, piece_of = boustrophedon(grid, centre, lambda p, q: checker.segment_ok(p, q))
     knots = np.array([centre(c) for c in order])
@@ -338,7 +359,7 @@ def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
     chunks = []
     n_tot = n_p = n_l = 0
     starts = [0] + [k for k in range(1, len(knots)) if kp[k] == -1] + [len(knots)]
-    for a, b in zip(starts[:-1], starts[1:]):
+    for a, b in zip(starts[:-1], starts[1:], strict=False):
         if smooth:
             pts, nt, npc, nl = _smooth(knots[a:b], checker, step)
         else:
@@ -348,9 +369,18 @@ def plan_coverage(region: np.ndarray, cell: tuple[float, float], tol: float, *,
     points = np.vstack(chunks)
     piece = _piece_labels(chunks)
     exc = checker.excursion(points[piece >= 0])
-    return CoveragePath(points=points, piece=piece, knots=knots, knot_piece=kp, grid=grid, cell=(ch, cw),
-                        spans_total=n_tot, spans_pchip=n_p, spans_linear=n_l,
-                        max_excursion=float(exc.max()) if len(exc) else 0.0)
+    return CoveragePath(
+        points=points,
+        piece=piece,
+        knots=knots,
+        knot_piece=kp,
+        grid=grid,
+        cell=(ch, cw),
+        spans_total=n_tot,
+        spans_pchip=n_p,
+        spans_linear=n_l,
+        max_excursion=float(exc.max()) if len(exc) else 0.0,
+    )
 
 
 def _piece_labels(chunks: list[np.ndarray]) -> np.ndarray:
@@ -365,8 +395,9 @@ def _piece_labels(chunks: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(labels)
 
 
-def coverage_fraction(region: np.ndarray, points: np.ndarray, radius: float,
-                      sucking: np.ndarray | None = None) -> float:
+def coverage_fraction(
+    region: np.ndarray, points: np.ndarray, radius: float, sucking: np.ndarray | None = None
+) -> float:
     """Fraction of region pixels (centres) within ``radius`` of the path polyline."""
     if not region.any():
         return 0.0
@@ -377,7 +408,7 @@ def coverage_fraction(region: np.ndarray, points: np.ndarray, radius: float,
     seg_ok = sucking[1:]
     if len(pts) == 1:
         cv2.circle(canvas, tuple(int(v) for v in pts[0]), 0, 0, -1, shift=4)
-    for a, b, ok in zip(pts[:-1], pts[1:], seg_ok):
+    for a, b, ok in zip(pts[:-1], pts[1:], seg_ok, strict=False):
         if ok:
             cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), 0, 1, cv2.LINE_8, shift=4)
     dist = cv2.distanceTransform(canvas, cv2.DIST_L2, 5)

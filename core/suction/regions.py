@@ -2,10 +2,12 @@
 
 Pixel coordinates are (x, y) = (column, row) of the image the mask belongs to.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence, Union
+from typing import Any
 
 import cv2
 import numpy as np
@@ -29,10 +31,11 @@ class Polygon:
     points: tuple[tuple[float, float], ...]
 
 
-RegionSpec = Union[Seed, Polygon, np.ndarray]
+RegionSpec = Seed | Polygon | np.ndarray
 
 
 def label_regions(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """8-connected labels of ``mask`` (image px, 0 = background) and the number of regions."""
     n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     return lab, n - 1
 
@@ -55,8 +58,9 @@ def pick_seed(mask: np.ndarray, seed: Seed) -> np.ndarray:
         ny, nx = int(iy[yi, xi]), int(ix[yi, xi])
         raise InvalidInputError(
             f"seed ({xi}, {yi}) is on background; nearest blood region at ({nx}, {ny}), "
-            f"{n} region{'s' if n != 1 else ''} found")
-    return lab == k
+            f"{n} region{'s' if n != 1 else ''} found"
+        )
+    return np.asarray(lab == k)
 
 
 def polygon_self_intersects(points: np.ndarray) -> tuple[int, int] | None:
@@ -71,14 +75,22 @@ def polygon_self_intersects(points: np.ndarray) -> tuple[int, int] | None:
         if len(j) == 0:
             continue
         c, d = a[j], b[j]
-        def orient(p1, p2, p3):
-            return np.sign((p2[..., 0] - p1[..., 0]) * (p3[..., 1] - p1[..., 1])
-                           - (p2[..., 1] - p1[..., 1]) * (p3[..., 0] - p1[..., 0]))
+
+        def orient(p1: Any, p2: Any, p3: Any) -> Any:
+            return np.sign(
+                (p2[..., 0] - p1[..., 0]) * (p3[..., 1] - p1[..., 1])
+                - (p2[..., 1] - p1[..., 1]) * (p3[..., 0] - p1[..., 0])
+            )
+
         o1, o2 = orient(a[i], b[i], c), orient(a[i], b[i], d)
         o3, o4 = orient(c, d, a[i]), orient(c, d, b[i])
         proper = (o1 * o2 < 0) & (o3 * o4 < 0)
-        touching = ((o1 == 0) & _on_seg(a[i], b[i], c)) | ((o2 == 0) & _on_seg(a[i], b[i], d)) \
-            | ((o3 == 0) & _on_seg(c, d, a[i])) | ((o4 == 0) & _on_seg(c, d, b[i]))
+        touching = (
+            ((o1 == 0) & _on_seg(a[i], b[i], c))
+            | ((o2 == 0) & _on_seg(a[i], b[i], d))
+            | ((o3 == 0) & _on_seg(c, d, a[i]))
+            | ((o4 == 0) & _on_seg(c, d, b[i]))
+        )
         hit = np.nonzero(proper | touching)[0]
         if len(hit):
             return i, int(j[hit[0]])
@@ -87,11 +99,17 @@ def polygon_self_intersects(points: np.ndarray) -> tuple[int, int] | None:
 
 def _on_seg(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """r (collinear with p-q) lies within the bounding box of segment p-q."""
-    return ((np.minimum(p[..., 0], q[..., 0]) <= r[..., 0]) & (r[..., 0] <= np.maximum(p[..., 0], q[..., 0]))
-            & (np.minimum(p[..., 1], q[..., 1]) <= r[..., 1]) & (r[..., 1] <= np.maximum(p[..., 1], q[..., 1])))
+    return np.asarray(
+        (np.minimum(p[..., 0], q[..., 0]) <= r[..., 0])
+        & (r[..., 0] <= np.maximum(p[..., 0], q[..., 0]))
+        & (np.minimum(p[..., 1], q[..., 1]) <= r[..., 1])
+        & (r[..., 1] <= np.maximum(p[..., 1], q[..., 1]))
+    )
 
 
 def polygon_mask(shape: tuple[int, int], polygon: Polygon) -> np.ndarray:
+    """Bool mask of ``shape`` (h, w) px inside ``polygon`` (x, y px). Raises InvalidInputError on fewer
+    than 3 distinct or non-finite vertices, a self-intersecting polygon or one under 1 px^2."""
     pts = np.asarray(polygon.points, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 3:
         raise InvalidInputError(f"polygon needs >= 3 (x, y) vertices, got shape {pts.shape}")
@@ -105,7 +123,8 @@ def polygon_mask(shape: tuple[int, int], polygon: Polygon) -> np.ndarray:
         i, j = hit
         raise InvalidInputError(
             f"polygon is self-intersecting: edge {i} ({pts[i].tolist()} -> {pts[(i + 1) % len(pts)].tolist()}) "
-            f"crosses edge {j} ({pts[j].tolist()} -> {pts[(j + 1) % len(pts)].tolist()})")
+            f"crosses edge {j} ({pts[j].tolist()} -> {pts[(j + 1) % len(pts)].tolist()})"
+        )
     area = 0.5 * abs(np.dot(pts[:, 0], np.roll(pts[:, 1], -1)) - np.dot(pts[:, 1], np.roll(pts[:, 0], -1)))
     if area < 1.0:
         raise InvalidInputError(f"polygon encloses {area:.2f} px^2; it is degenerate")
@@ -134,7 +153,8 @@ def select_region(blood: np.ndarray, region: RegionSpec | Sequence[RegionSpec] |
             if not part.any():
                 _, n = label_regions(blood)
                 raise InvalidInputError(
-                    f"polygon {i} ({int(inside.sum())} px) contains no blood; {n} region(s) found elsewhere")
+                    f"polygon {i} ({int(inside.sum())} px) contains no blood; {n} region(s) found elsewhere"
+                )
         elif isinstance(spec, np.ndarray):
             if spec.shape != (h, w):
                 raise InvalidInputError(f"region mask {i} has shape {spec.shape}, image is {(h, w)}")

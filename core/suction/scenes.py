@@ -5,6 +5,7 @@ field stop), specular highlights on blood and on wet tissue, one or more blood p
 shapes and shades, and metallic or black instruments that may occlude pools. The ground truth
 is blood not hidden by an instrument; highlights on blood count as blood.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,16 +32,15 @@ def smooth_noise(rng: np.random.Generator, shape: tuple[int, int], cells: int) -
     h, w = shape
     gh, gw = max(2, int(cells * h / max(h, w)) + 2), max(2, int(cells * w / max(h, w)) + 2)
     g = rng.standard_normal((gh, gw)).astype(np.float32)
-    return cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+    return np.asarray(cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC))
 
 
-def blob_polygon(rng: np.random.Generator, centre: tuple[float, float], radius: float,
-                 n: int = 96) -> np.ndarray:
+def blob_polygon(rng: np.random.Generator, centre: tuple[float, float], radius: float, n: int = 96) -> np.ndarray:
     """Closed star-shaped blob: r(phi) = r0 (1 + sum_k a_k cos(k phi + p_k)), (n, 2) float (x, y)."""
     phi = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
     r = np.ones(n)
     for k in range(2, 6):
-        r += rng.uniform(0.0, 0.28 / k ** 0.7) * np.cos(k * phi + rng.uniform(0, 2 * np.pi))
+        r += rng.uniform(0.0, 0.28 / k**0.7) * np.cos(k * phi + rng.uniform(0, 2 * np.pi))
     r = radius * np.clip(r, 0.35, None)
     return np.stack([centre[0] + r * np.cos(phi), centre[1] + r * np.sin(phi)], axis=1)
 
@@ -57,15 +57,17 @@ def _tissue(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
     s = min(h, w)
     for _ in range(rng.integers(2, 7)):
         pts = np.cumsum(rng.normal(0, s * 0.06, (12, 2)), axis=0) + rng.uniform(0, [w, h])
-        cv2.polylines(vessels, [pts.astype(np.int32)], False, 255, max(1, int(s * rng.uniform(0.003, 0.008))),
-                      cv2.LINE_AA)
+        cv2.polylines(
+            vessels, [pts.astype(np.int32)], False, 255, max(1, int(s * rng.uniform(0.003, 0.008))), cv2.LINE_AA
+        )
     v = cv2.GaussianBlur(vessels, (0, 0), max(0.8, s * 0.002)).astype(np.float32)[:, :, None] / 255.0
     img = img * (1 - 0.45 * v) + np.array([150, 55, 60], np.float32) * 0.45 * v
-    return img
+    return np.asarray(img)
 
 
-def _highlights(rng: np.random.Generator, shape: tuple[int, int], inside: np.ndarray | None,
-                count: int, size: float) -> np.ndarray:
+def _highlights(
+    rng: np.random.Generator, shape: tuple[int, int], inside: np.ndarray | None, count: int, size: float
+) -> np.ndarray:
     """Soft elliptical specular blobs (alpha in [0, 1]) centred inside ``inside`` if given."""
     h, w = shape
     alpha = np.zeros(shape, np.float32)
@@ -82,7 +84,7 @@ def _highlights(rng: np.random.Generator, shape: tuple[int, int], inside: np.nda
         ax = (max(1, int(size * rng.uniform(0.3, 1.0))), max(1, int(size * rng.uniform(0.15, 0.5))))
         cv2.ellipse(alpha, c, ax, rng.uniform(0, 180), 0, 360, 1.0, -1, cv2.LINE_AA)
     k = max(0.7, size * 0.25)
-    return np.clip(cv2.GaussianBlur(alpha, (0, 0), k) * 1.6, 0, 1)
+    return np.asarray(np.clip(cv2.GaussianBlur(alpha, (0, 0), k) * 1.6, 0, 1))
 
 
 def _instrument(rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -90,8 +92,12 @@ def _instrument(rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.nd
     h, w = shape
     s = min(h, w)
     side = rng.integers(4)
-    start = [(rng.uniform(0, w), -s * 0.1), (w + s * 0.1, rng.uniform(0, h)),
-             (rng.uniform(0, w), h + s * 0.1), (-s * 0.1, rng.uniform(0, h))][side]
+    start = [
+        (rng.uniform(0, w), -s * 0.1),
+        (w + s * 0.1, rng.uniform(0, h)),
+        (rng.uniform(0, w), h + s * 0.1),
+        (-s * 0.1, rng.uniform(0, h)),
+    ][side]
     end = (rng.uniform(0.25, 0.75) * w, rng.uniform(0.25, 0.75) * h)
     width = s * rng.uniform(0.04, 0.09)
     m = np.zeros(shape, np.uint8)
@@ -102,7 +108,7 @@ def _instrument(rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.nd
     n = np.array([-d[1], d[0]]) / (np.linalg.norm(d) + 1e-9)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     t = ((xx - start[0]) * n[0] + (yy - start[1]) * n[1]) / (width * 0.5)
-    shade = np.clip(1.0 - 0.6 * t ** 2, 0.2, 1.0) + 0.5 * np.exp(-((t - 0.3) / 0.15) ** 2)
+    shade = np.clip(1.0 - 0.6 * t**2, 0.2, 1.0) + 0.5 * np.exp(-(((t - 0.3) / 0.15) ** 2))
     grey = rng.uniform(150, 210) if rng.random() < 0.6 else rng.uniform(25, 50)  # steel or black
     col = np.clip(grey * shade, 0, 255)[:, :, None] * np.array([1.0, 1.0, 1.03], np.float32)
     return m.astype(np.float32) / 255.0, col
@@ -115,12 +121,18 @@ def tissue_background(seed: int, size: tuple[int, int] = (640, 480), *, vignetti
     img = _tissue(rng, (h, w))
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     rr = np.hypot((xx - w / 2) / (w / 2), (yy - h / 2) / (h / 2)) / np.sqrt(2)
-    img *= (1 - vignetting * rr ** 2)[:, :, None]
-    return np.clip(img, 0, 255).astype(np.uint8)
+    img *= (1 - vignetting * rr**2)[:, :, None]
+    return np.asarray(np.clip(img, 0, 255).astype(np.uint8))
 
 
-def make_scene(seed: int, size: tuple[int, int] = (640, 480), *, n_pools: int | None = None,
-               instruments: int | None = None, field_stop: bool | None = None) -> Scene:
+def make_scene(
+    seed: int,
+    size: tuple[int, int] = (640, 480),
+    *,
+    n_pools: int | None = None,
+    instruments: int | None = None,
+    field_stop: bool | None = None,
+) -> Scene:
     """Generate scene ``seed`` at ``size`` = (width, height) px."""
     w, h = int(size[0]), int(size[1])
     if w < 32 or h < 32:
@@ -147,9 +159,11 @@ def make_scene(seed: int, size: tuple[int, int] = (640, 480), *, n_pools: int | 
         blood_alpha = np.maximum(blood_alpha, a)
         pools.append(a >= 0.5)
         radii.append(r)
-    spec = wet
-    for pm, r in zip(pools, radii):  # reflections of the light source: a fraction of the pool's size
-        hl = _highlights(rng, shape, pm, int(rng.integers(1, 5)), min(s * rng.uniform(0.02, 0.06), 0.3 * r))
+    spec: np.ndarray = wet
+    for pool_mask, r in zip(
+        pools, radii, strict=False
+    ):  # reflections of the light source: a fraction of the pool's size
+        hl = _highlights(rng, shape, pool_mask, int(rng.integers(1, 5)), min(s * rng.uniform(0.02, 0.06), 0.3 * r))
         spec = np.maximum(spec, hl * (blood_alpha > 0.5))
     img = img * (1 - spec[:, :, None]) + np.array([252, 248, 245], np.float32) * spec[:, :, None]
     n_inst = int(rng.integers(0, 3)) if instruments is None else instruments
@@ -162,7 +176,7 @@ def make_scene(seed: int, size: tuple[int, int] = (640, 480), *, n_pools: int | 
         inst = np.maximum(inst, a)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     rr = np.hypot((xx - w / 2) / (w / 2), (yy - h / 2) / (h / 2)) / np.sqrt(2)
-    img *= (1 - rng.uniform(0.25, 0.55) * rr ** 2)[:, :, None] * rng.uniform(0.85, 1.1)
+    img *= (1 - rng.uniform(0.25, 0.55) * rr**2)[:, :, None] * rng.uniform(0.85, 1.1)
     stop = rng.random() < 0.3 if field_stop is None else field_stop
     visible = np.ones(shape, bool)
     if stop:

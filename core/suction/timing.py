@@ -1,4 +1,5 @@
 """Timing and level-following z along a planned path, with lift-travel-dip hops between pools."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,9 +7,18 @@ import numpy as np
 from . import level
 
 
-def time_path(xy_mm: np.ndarray, piece: np.ndarray, piece_area_mm2: dict[int, float], *, speed_mm_s: float,
-              work_plane_z_mm: float, initial_height_mm: float, flow_ml_min: float, depth_mm: float,
-              floor_margin_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def time_path(
+    xy_mm: np.ndarray,
+    piece: np.ndarray,
+    piece_area_mm2: dict[int, float],
+    *,
+    speed_mm_s: float,
+    work_plane_z_mm: float,
+    initial_height_mm: float,
+    flow_ml_min: float,
+    depth_mm: float,
+    floor_margin_mm: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(xy, piece, t_s, tip_z) with transit hops expanded.
 
     Inside a pool the tip moves at ``speed_mm_s`` horizontally and its z follows
@@ -41,8 +51,12 @@ def time_path(xy_mm: np.ndarray, piece: np.ndarray, piece_area_mm2: dict[int, fl
             out_xy += [xy[i - 1], xy[i], xy[i], xy[i]]
             out_piece += [-1, -1, -1, owner[i]]
             out_z += [z_lift, z_lift, tip_z[i], tip_z[i]]
-            out_dt += [abs(tip_z[i - 1] - z_lift) / speed_mm_s, seg[i - 1] / speed_mm_s,
-                       abs(tip_z[i] - z_lift) / speed_mm_s, 0.0]
+            out_dt += [
+                abs(tip_z[i - 1] - z_lift) / speed_mm_s,
+                seg[i - 1] / speed_mm_s,
+                abs(tip_z[i] - z_lift) / speed_mm_s,
+                0.0,
+            ]
         else:
             out_xy.append(xy[i])
             out_piece.append(piece[i])

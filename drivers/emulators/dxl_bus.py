@@ -8,7 +8,14 @@ pulling into the wall stops where the spring force equals Goal Current.
 Faults on demand: ``silence`` (no reply), ``corrupt_replies`` (bad CRC), ``inject_hardware_error``
 (overload/overheating: alert bit + torque off), ``vanish`` (servo leaves the bus), ``jam``
 (motor blocked: current saturates at Goal Current), ``disconnect`` (port disappears).
+
+Bus Watchdog (98) as the XM430 e-manual describes it: with torque on and 98 = 1..127 (x 20 ms),
+a servo that receives no instruction packet addressed to it (its id, broadcast, or a sync
+packet listing it) for longer stops (Goal Position := Present Position), 98 reads -1 (0xFF)
+and the goal registers (100, 102, 104, 116) refuse writes with a data range error until 98
+is written 0. Torque stays on: the e-manual documents a stop, not a torque release.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,21 +32,67 @@ RPM_PER_VEL_UNIT = 0.229
 INST_PING, INST_READ, INST_WRITE, INST_REBOOT = 0x01, 0x02, 0x03, 0x08
 INST_STATUS, INST_SYNC_READ, INST_SYNC_WRITE = 0x55, 0x82, 0x83
 BROADCAST = 0xFE
-ERR_CRC, ERR_INSTRUCTION, ERR_DATA_LIMIT, ERR_ACCESS = 3, 2, 6, 7
+ERR_CRC, ERR_INSTRUCTION, ERR_DATA_RANGE, ERR_DATA_LIMIT, ERR_ACCESS = 3, 2, 4, 6, 7
+WATCHDOG_UNIT_S = 0.020
+WATCHDOG_ERROR = 0xFF
+_GOAL_ADDRS = set(range(100, 108)) | set(range(116, 120))
 ALERT = 0x80
 
 # addr: (size, default); EEPROM below 64; read-only set below.
 _TABLE = {
-    0: (2, MODEL_XM430_W350), 2: (4, 0), 6: (1, 48), 7: (1, 1), 8: (1, 1), 9: (1, 250), 10: (1, 0),
-    11: (1, 3), 12: (1, 255), 13: (1, 2), 20: (4, 0), 24: (4, 10), 31: (1, 80), 32: (2, 160),
-    34: (2, 95), 36: (2, 885), 38: (2, 1193), 44: (4, 200), 48: (4, 4095), 52: (4, 0), 63: (1, 52),
-    64: (1, 0), 65: (1, 0), 68: (1, 2), 69: (1, 0), 70: (1, 0), 76: (2, 1920), 78: (2, 100),
-    80: (2, 0), 82: (2, 0), 84: (2, 800), 88: (2, 0), 90: (2, 0), 98: (1, 0), 100: (2, 885),
-    102: (2, 1193), 104: (4, 0), 108: (4, 0), 112: (4, 0), 116: (4, 0), 120: (2, 0), 122: (1, 0),
-    123: (1, 0), 124: (2, 0), 126: (2, 0), 128: (4, 0), 132: (4, 0), 136: (4, 0), 140: (4, 0),
-    144: (2, 120), 146: (1, 35),
+    0: (2, MODEL_XM430_W350),
+    2: (4, 0),
+    6: (1, 48),
+    7: (1, 1),
+    8: (1, 1),
+    9: (1, 250),
+    10: (1, 0),
+    11: (1, 3),
+    12: (1, 255),
+    13: (1, 2),
+    20: (4, 0),
+    24: (4, 10),
+    31: (1, 80),
+    32: (2, 160),
+    34: (2, 95),
+    36: (2, 885),
+    38: (2, 1193),
+    44: (4, 200),
+    48: (4, 4095),
+    52: (4, 0),
+    63: (1, 52),
+    64: (1, 0),
+    65: (1, 0),
+    68: (1, 2),
+    69: (1, 0),
+    70: (1, 0),
+    76: (2, 1920),
+    78: (2, 100),
+    80: (2, 0),
+    82: (2, 0),
+    84: (2, 800),
+    88: (2, 0),
+    90: (2, 0),
+    98: (1, 0),
+    100: (2, 885),
+    102: (2, 1193),
+    104: (4, 0),
+    108: (4, 0),
+    112: (4, 0),
+    116: (4, 0),
+    120: (2, 0),
+    122: (1, 0),
+    123: (1, 0),
+    124: (2, 0),
+    126: (2, 0),
+    128: (4, 0),
+    132: (4, 0),
+    136: (4, 0),
+    140: (4, 0),
+    144: (2, 120),
+    146: (1, 35),
 }
-_READ_ONLY = set(range(0, 7)) | {69, 70} | set(range(120, 148))
+_READ_ONLY = set(range(7)) | {69, 70} | set(range(120, 148))
 _CRC_TABLE: list[int] = []
 
 
@@ -73,18 +126,28 @@ def stuff(body: bytes) -> bytes:
 
 
 def unstuff(body: bytes) -> bytes:
+    """Remove Protocol 2.0 byte stuffing (0xFF 0xFF 0xFD 0xFD -> 0xFF 0xFF 0xFD) from a packet body."""
     out = bytearray()
     i = 0
     while i < len(body):
         out.append(body[i])
-        if body[i] == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF \
-                and i + 1 < len(body) and body[i + 1] == 0xFD:
+        if (
+            body[i] == 0xFD
+            and len(out) >= 3
+            and out[-3] == 0xFF
+            and out[-2] == 0xFF
+            and i + 1 < len(body)
+            and body[i + 1] == 0xFD
+        ):
             i += 1
         i += 1
     return bytes(out)
 
 
 def make_packet(dxl_id: int, instruction: int, params: bytes, *, error: int | None = None) -> bytes:
+    """A complete Protocol 2.0 packet (header, id, length, instruction, stuffed params, CRC);
+    ``error`` makes it a status packet.
+    """
     payload = bytes([instruction]) + (bytes([error]) if error is not None else b"") + params
     stuffed = stuff(payload)
     length = len(stuffed) + 2
@@ -122,6 +185,8 @@ class ServoModel:
         self.silent = False
         self.vanished = False
         self.jammed = False
+        self.last_instruction_s: float | None = None
+        self.watchdog_trips = 0
         self.present_override: dict[int, tuple[int, int]] = {}
         """addr -> (size, value) forced into the present-value registers (wire-format tests)."""
         self._sync_present()
@@ -129,21 +194,25 @@ class ServoModel:
     # raw table access
     def _put(self, addr: int, size: int, value: int) -> None:
         fmt = {1: "<B", 2: "<H", 4: "<I"}[size]
-        self.table[addr:addr + size] = struct.pack(fmt, int(value) & ((1 << (8 * size)) - 1))
+        self.table[addr : addr + size] = struct.pack(fmt, int(value) & ((1 << (8 * size)) - 1))
 
     def get(self, addr: int, size: int, signed: bool = False) -> int:
+        """Control-table value at ``addr`` (``size`` bytes, little-endian; ``signed`` as two's complement)."""
         fmt = {1: "<b", 2: "<h", 4: "<i"}[size] if signed else {1: "<B", 2: "<H", 4: "<I"}[size]
-        return struct.unpack(fmt, bytes(self.table[addr:addr + size]))[0]
+        return int(struct.unpack(fmt, bytes(self.table[addr : addr + size]))[0])
 
     @property
     def torque_on(self) -> bool:
+        """Torque Enable (64) is 1."""
         return self.table[64] == 1
 
     @property
     def hardware_error(self) -> int:
+        """Hardware Error Status (70) bits."""
         return self.table[70]
 
     def status_error(self) -> int:
+        """The error byte of this servo's status packets: the alert bit while a hardware error is latched."""
         return ALERT if self.table[70] else 0
 
     def _sync_present(self) -> None:
@@ -163,6 +232,8 @@ class ServoModel:
             return ERR_ACCESS
         if addr < 64 and self.torque_on:
             return ERR_ACCESS  # EEPROM is locked while torque is on
+        if self.table[98] == WATCHDOG_ERROR and any(a in _GOAL_ADDRS for a in range(addr, end)):
+            return ERR_DATA_RANGE  # goals are read-only after a bus watchdog error
         new = bytearray(self.table)
         new[addr:end] = data
         limit = struct.unpack("<H", new[38:40])[0]
@@ -180,6 +251,18 @@ class ServoModel:
         self.table[:] = new
         return 0
 
+    def watchdog(self, now_s: float) -> None:
+        """Trip the Bus Watchdog if armed, torque on, and no instruction for longer than 98 x 20 ms."""
+        period = self.table[98]
+        if not self.torque_on or not 1 <= period <= 127:
+            return
+        if self.last_instruction_s is None:
+            self.last_instruction_s = now_s
+        elif now_s - self.last_instruction_s > period * WATCHDOG_UNIT_S:
+            self.table[98] = WATCHDOG_ERROR
+            self._put(116, 4, int(round(self.position_ticks)))  # stop where it is
+            self.watchdog_trips += 1
+
     def reboot(self) -> None:
         """Reboot / power cycle: RAM to defaults, hardware error cleared, turn count lost."""
         eeprom = bytes(self.table[:64])
@@ -190,6 +273,10 @@ class ServoModel:
         self._sync_present()
 
     def step(self, dt_s: float) -> None:
+        """Advance by ``dt_s`` seconds: with torque on in modes 3-5 the position moves toward Goal
+        Position (first order, capped by the profile velocity); past the taut point the cable
+        spring limits the pull to what the current limit holds; a jammed servo stalls at its cap.
+        """
         mode = self.table[11]
         if not self.torque_on or mode not in (3, 4, 5) or dt_s <= 0:
             self.velocity_ticks_s = 0.0
@@ -236,9 +323,16 @@ class DynamixelBusEmulator(PtyDevice):
     return delay 0, current limit); ``False`` leaves factory defaults.
     """
 
-    def __init__(self, servos: list[ServoModel] | tuple[int, ...], *, configured: bool = True,
-                 current_limit_units: int = 372, return_delay_units: int = 0) -> None:
-        super().__init__("dxl-bus-emulator")
+    def __init__(
+        self,
+        servos: list[ServoModel] | tuple[int, ...],
+        *,
+        configured: bool = True,
+        current_limit_units: int = 372,
+        return_delay_units: int = 0,
+        baud_bps: int | None = None,
+    ) -> None:
+        super().__init__("dxl-bus-emulator", baud_bps=baud_bps)
         models = [s if isinstance(s, ServoModel) else ServoModel(servo_id=int(s)) for s in servos]
         self.servos: dict[int, ServoModel] = {m.servo_id: m for m in models}
         if configured:
@@ -248,7 +342,7 @@ class DynamixelBusEmulator(PtyDevice):
                 m._put(38, 2, current_limit_units)
                 m._put(102, 2, current_limit_units)
         self.lock = threading.RLock()
-        self.events: list[tuple] = []
+        self.events: list[tuple[str, int, int | None, bytes]] = []
         """(instruction, servo_id, address, data) for every write/reboot the bus applied, in order."""
         self._buf = bytearray()
         self._corrupt = 0
@@ -285,28 +379,35 @@ class DynamixelBusEmulator(PtyDevice):
             self.servos[servo_id].vanished = True
 
     def jam(self, servo_id: int, on: bool = True) -> None:
+        """Servo ``servo_id`` stops following its goal (``on``) or moves again."""
         with self.lock:
             self.servos[servo_id].jammed = on
 
     def power_cycle(self) -> None:
+        """Every servo reboots (torque off, hardware errors cleared, multi-turn count lost)."""
         with self.lock:
             for s in self.servos.values():
                 s.reboot()
 
     def servo(self, servo_id: int) -> ServoModel:
+        """The model of servo ``servo_id`` (tests read and change its state)."""
         return self.servos[servo_id]
 
     # ---- wire ---------------------------------------------------------------------------
     def on_idle(self, now_s: float) -> None:
+        """Advance every present servo to ``now_s`` (monotonic seconds): watchdog and motion."""
         with self.lock:
             dt = 0.0 if self._last_s is None else min(now_s - self._last_s, 0.05)
             self._last_s = now_s
             for s in self.servos.values():
                 if not s.vanished:
+                    s.watchdog(now_s)
                     s.step(dt)
 
     def on_bytes(self, data: bytes, now_s: float) -> None:
+        """Bytes from the driver: parse complete packets and answer each as an XM430 would."""
         self.on_idle(now_s)
+        self._now_s = now_s
         self._buf.extend(data)
         while True:
             i = self._buf.find(b"\xff\xff\xfd\x00")
@@ -352,8 +453,12 @@ class DynamixelBusEmulator(PtyDevice):
                 self.send(bytes(out))
                 return
             inst, params = body[0], body[1:]
-            targets = list(self.servos.values()) if dxl_id == BROADCAST else \
-                [s for s in (self._present(dxl_id),) if s is not None]
+            self._touch(dxl_id, inst, params)
+            targets = (
+                list(self.servos.values())
+                if dxl_id == BROADCAST
+                else [s for s in (self._present(dxl_id),) if s is not None]
+            )
             targets = [s for s in targets if not s.vanished]
             if inst == INST_PING:
                 for s in sorted(targets, key=lambda m: m.servo_id):
@@ -364,7 +469,7 @@ class DynamixelBusEmulator(PtyDevice):
                     if addr + length > 256:
                         out += self._reply(s, error=ERR_ACCESS)
                     else:
-                        out += self._reply(s, bytes(s.table[addr:addr + length]))
+                        out += self._reply(s, bytes(s.table[addr : addr + length]))
             elif inst == INST_WRITE:
                 addr = params[0] | params[1] << 8
                 for s in targets:
@@ -384,21 +489,46 @@ class DynamixelBusEmulator(PtyDevice):
                 for sid in params[4:]:
                     s = self._present(sid)
                     if s is not None:
-                        out += self._reply(s, bytes(s.table[addr:addr + length]))
+                        out += self._reply(s, bytes(s.table[addr : addr + length]))
             elif inst == INST_SYNC_WRITE and dxl_id == BROADCAST:
                 addr, length = struct.unpack("<HH", params[:4])
                 blob = params[4:]
                 for k in range(0, len(blob) - length, length + 1):
                     s = self._present(blob[k])
-                    if s is not None and s.write(addr, blob[k + 1:k + 1 + length]) == 0:
-                        self.events.append(("sync_write", s.servo_id, addr, bytes(blob[k + 1:k + 1 + length])))
+                    if s is not None and s.write(addr, blob[k + 1 : k + 1 + length]) == 0:
+                        self.events.append(("sync_write", s.servo_id, addr, bytes(blob[k + 1 : k + 1 + length])))
             elif dxl_id != BROADCAST:
                 for s in targets:
                     out += self._reply(s, error=ERR_INSTRUCTION)
         if out:
             self.send(bytes(out))
 
+    def _touch(self, dxl_id: int, inst: int, params: bytes) -> None:
+        """An instruction packet reached these servos: their bus watchdogs restart."""
+        now = getattr(self, "_now_s", None)
+        if dxl_id == BROADCAST and inst == INST_SYNC_READ:
+            ids = list(params[4:])
+        elif dxl_id == BROADCAST and inst == INST_SYNC_WRITE:
+            length = struct.unpack("<H", params[2:4])[0]
+            ids = list(params[4 :: length + 1])
+        elif dxl_id == BROADCAST:
+            ids = list(self.servos)
+        else:
+            ids = [dxl_id]
+        for sid in ids:
+            s = self.servos.get(sid)
+            if s is not None and not s.vanished:
+                s.last_instruction_s = now
+
     def torque_writes(self) -> list[tuple[int, int]]:
         """(servo_id, value) of every Torque Enable write, in order."""
         with self.lock:
             return [(e[1], e[3][0]) for e in self.events if e[0] in ("write", "sync_write") and e[2] == 64]
+
+
+if __name__ == "__main__":  # python -m vertip.drivers.emulators.dxl_bus: see emulators/process.py
+    import sys
+
+    from vertip.drivers.emulators.process import main
+
+    sys.exit(main("dxl"))

@@ -6,29 +6,80 @@ moves with a planner queue, ``$J=`` jogs (``error:15`` beyond travel), realtime 
 0x18 0x85, M8/M9 flood coolant, ``error:N`` for locked/unknown input. Status reports carry
 ``Ov:..|A:F`` only every 10th report or right after a coolant change, as GRBL does.
 
+Alarms as GRBL 1.1h raises them: a limit alarm (1 hard, 2 soft) stops motion and coolant,
+pushes ``ALARM:N``; for ``critical_window_s`` (500 ms) a soft reset is discarded, then
+``[MSG:Reset to continue]`` and every line is ignored until a reset. Homing failures (6-9)
+reset GRBL by themselves (``ALARM:N``, banner, locked). ``resets_discarded`` counts the drops.
+
 Faults: ``trigger_alarm(code)``, ``fail_next_homing(code)``, ``silence()``, ``disconnect()``.
 """
+
 from __future__ import annotations
 
 import re
 import threading
+import time
 from collections import deque
 
 from .pty_device import PtyDevice
 
 BANNER = b"\r\nGrbl 1.1h ['$' for help]\r\n"
 _WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")
-_DEFAULTS = {0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0, 20: 1,
-             21: 0, 22: 1, 23: 0, 24: 25.0, 25: 500.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
-             100: 250.0, 101: 250.0, 102: 800.0, 110: 500.0, 111: 500.0, 112: 600.0,
-             120: 10.0, 121: 10.0, 122: 50.0, 130: 200.0, 131: 200.0, 132: 80.0}
-CRITICAL_ALARMS = {1, 2, 3, 6, 7, 8, 9}  # need a soft reset before anything else
+_DEFAULTS = {
+    0: 10,
+    1: 25,
+    2: 0,
+    3: 0,
+    4: 0,
+    5: 0,
+    6: 0,
+    10: 1,
+    11: 0.010,
+    12: 0.002,
+    13: 0,
+    20: 1,
+    21: 0,
+    22: 1,
+    23: 0,
+    24: 25.0,
+    25: 500.0,
+    26: 250,
+    27: 1.0,
+    30: 1000,
+    31: 0,
+    32: 0,
+    100: 250.0,
+    101: 250.0,
+    102: 800.0,
+    110: 500.0,
+    111: 500.0,
+    112: 600.0,
+    120: 10.0,
+    121: 10.0,
+    122: 50.0,
+    130: 200.0,
+    131: 200.0,
+    132: 80.0,
+}
+CRITICAL_ALARMS = {1, 2}  # hard/soft limit: "[MSG:Reset to continue]", lines ignored until reset
+SELF_RESET_ALARMS = {6, 7, 8, 9}  # homing failures: GRBL aborts and re-initialises
 
 
 class GrblEmulator(PtyDevice):
-    def __init__(self, *, settings: dict[int, float] | None = None, homing_time_s: float = 0.15,
-                 hold_decel_s: float = 0.05) -> None:
-        super().__init__("grbl-emulator")
+    """GRBL 1.1h on a pty: one Z axis (mm) with homing, soft limits, feed hold, alarms and the
+    flood-coolant pin (the pump). Faults are injected by the public methods.
+    """
+
+    def __init__(
+        self,
+        *,
+        settings: dict[int, float] | None = None,
+        homing_time_s: float = 0.15,
+        hold_decel_s: float = 0.05,
+        critical_window_s: float = 0.5,
+        baud_bps: int | None = None,
+    ) -> None:
+        super().__init__("grbl-emulator", baud_bps=baud_bps)
         self.settings = dict(_DEFAULTS)
         self.settings.update(settings or {})
         self.homing_time_s = homing_time_s
@@ -39,6 +90,10 @@ class GrblEmulator(PtyDevice):
         self.coolant = False
         self.state = "Alarm" if self.settings[22] else "Idle"
         self._critical = False
+        self.critical_window_s = critical_window_s
+        self._window_until: float | None = None
+        self.resets_discarded = 0
+        self.resets = 0
         self._line = bytearray()
         self._queue: deque[tuple[float, float]] = deque()
         self._feed_mm_min = 0.0
@@ -58,10 +113,12 @@ class GrblEmulator(PtyDevice):
             self._alarm(code)
 
     def fail_next_homing(self, code: int = 9) -> None:
+        """The next ``$H`` ends in ``ALARM:code`` (9: homing fail, limit switch not found)."""
         with self.lock:
             self._fail_homing = code
 
     def silence(self, on: bool = True) -> None:
+        """Stop answering (``on``), as a board whose USB link hangs, or answer again."""
         with self.lock:
             self._silent = on
 
@@ -74,14 +131,16 @@ class GrblEmulator(PtyDevice):
         self._queue.clear()
         self._homing_until = None
         self.state = "Alarm"
-        self._critical = code in CRITICAL_ALARMS
-        if self._critical:  # GRBL's mc_reset() stops spindle and coolant
-            self.coolant, self._ov_due = False, True
+        self.coolant, self._ov_due = False, True  # GRBL's mc_reset() stops spindle and coolant
         self._out(f"ALARM:{code}")
-        if self._critical:
-            self._out("[MSG:Reset to continue]")
+        if code in CRITICAL_ALARMS:
+            self._critical = True
+            self._window_until = time.monotonic() + self.critical_window_s  # then "Reset to continue"
+        elif code in SELF_RESET_ALARMS:
+            self._soft_reset()
 
     def on_bytes(self, data: bytes, now_s: float) -> None:
+        """Bytes from the driver: realtime characters act at once, lines are queued and answered."""
         with self.lock:
             self.on_idle(now_s)
             if self._silent:
@@ -99,7 +158,10 @@ class GrblEmulator(PtyDevice):
                     if self.state.startswith("Hold"):
                         self.state = "Run" if self._queue else "Idle"
                 elif b == 0x18:
-                    self._soft_reset()
+                    if self._window_until is not None:
+                        self.resets_discarded += 1  # GRBL clears a pending reset when it blocks
+                    else:
+                        self._soft_reset()
                 elif b == 0x85:
                     if self.state == "Jog":
                         self._queue.clear()
@@ -113,6 +175,7 @@ class GrblEmulator(PtyDevice):
                     self._line.append(b)
 
     def _soft_reset(self) -> None:
+        self.resets += 1
         moving = self.state in ("Run", "Jog", "Home") or self.state.startswith("Hold")
         self._queue.clear()
         self._homing_until = None
@@ -240,9 +303,13 @@ class GrblEmulator(PtyDevice):
         return self._out("error:3")
 
     def on_idle(self, now_s: float) -> None:
+        """Advance motion and homing to ``now_s`` (monotonic seconds) and send due reports."""
         with self.lock:
             dt = 0.0 if self._last_s is None else min(now_s - self._last_s, 0.05)
             self._last_s = now_s
+            if self._window_until is not None and now_s >= self._window_until:
+                self._window_until = None
+                self._out("[MSG:Reset to continue]")
             if self.state == "Home" and self._homing_until is not None and now_s >= self._homing_until:
                 self._homing_until = None
                 if self._fail_homing is not None:
@@ -251,7 +318,11 @@ class GrblEmulator(PtyDevice):
                 self.z_mm = 0.0
                 self.state = "Idle"
                 self._out("ok")
-            elif self.state == "Hold:0" and self._hold_since is not None and now_s - self._hold_since >= self.hold_decel_s:
+            elif (
+                self.state == "Hold:0"
+                and self._hold_since is not None
+                and now_s - self._hold_since >= self.hold_decel_s
+            ):
                 self.state = "Hold:1"
             elif self.state in ("Run", "Jog"):
                 while self._queue and dt > 0:
@@ -266,3 +337,11 @@ class GrblEmulator(PtyDevice):
                         dt = 0.0
                 if not self._queue:
                     self.state = "Idle"
+
+
+if __name__ == "__main__":  # python -m vertip.drivers.emulators.grbl: see emulators/process.py
+    import sys
+
+    from vertip.drivers.emulators.process import main
+
+    sys.exit(main("grbl"))

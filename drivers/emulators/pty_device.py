@@ -1,11 +1,14 @@
 """A pseudo-terminal owned by an emulator thread."""
+
 from __future__ import annotations
 
 import os
 import select
+import termios
 import threading
 import time
 import tty
+from typing import Self
 
 
 class PtyDevice:
@@ -16,7 +19,7 @@ class PtyDevice:
     client then sees I/O errors, like an unplugged USB adapter.
     """
 
-    def __init__(self, name: str, *, idle_period_s: float = 0.002) -> None:
+    def __init__(self, name: str, *, idle_period_s: float = 0.002, baud_bps: int | None = None) -> None:
         self._name = name
         self._idle_period_s = idle_period_s
         self._master, self._slave = os.openpty()
@@ -28,27 +31,45 @@ class PtyDevice:
         self._io_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._connected = True
+        self.baud_bps = baud_bps
+        """If set, bytes written while the client's line speed differs are dropped (a UART at the
+        wrong baud rate reads garbage), so a baud scan finds the device at its own rate only."""
+        self.wrong_baud_bytes = 0
+
+    def client_baud_ok(self) -> bool:
+        """Whether the client set the pty to ``baud_bps`` (termios speed of the slave side)."""
+        if self.baud_bps is None:
+            return True
+        want = getattr(termios, f"B{self.baud_bps}", None)
+        try:
+            speed = termios.tcgetattr(self._slave)[5]
+        except (termios.error, OSError):
+            return False
+        return want is None or speed == want
 
     # subclasses implement these
     def on_bytes(self, data: bytes, now_s: float) -> None:  # pragma: no cover - abstract
+        """Bytes the client wrote, received at ``now_s`` (monotonic seconds). Subclasses implement it."""
         raise NotImplementedError
 
     def on_idle(self, now_s: float) -> None:
-        pass
+        """Called about every ``idle_period_s`` with the monotonic time (motion, timers)."""
 
-    def start(self):
+    def start(self) -> Self:
+        """Start the emulator thread (idempotent); returns self."""
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
             self._thread.start()
         return self
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def send(self, data: bytes) -> None:
+        """Write ``data`` to the client (dropped while disconnected or at the wrong baud rate)."""
         with self._io_lock:
             if not self._connected:
                 return
@@ -76,11 +97,8 @@ class PtyDevice:
                     pass
         os.write(self._wake_w, b"x")
 
-    @property
-    def connected(self) -> bool:
-        return self._connected
-
     def stop(self) -> None:
+        """Stop the thread and close the pty (idempotent)."""
         self._stop.set()
         try:
             os.write(self._wake_w, b"x")
@@ -117,7 +135,9 @@ class PtyDevice:
                     data = os.read(self._master, 4096)
                 except OSError:
                     data = b""
-                if data:
+                if data and not self.client_baud_ok():
+                    self.wrong_baud_bytes += len(data)
+                elif data:
                     self.on_bytes(data, now)
             if self._connected:
                 self.on_idle(now)

@@ -3,22 +3,28 @@
 They raise the same typed errors as the real backends: CommunicationError for timeouts and
 silent servos, DeviceError for faults/alarms and use before open(), InvalidInputError for NaN.
 """
+
 from __future__ import annotations
 
 import math
 import threading
 import time
 from collections import deque
-from typing import Callable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import numpy as np
 
 from vertip.core.errors import CommunicationError, DeviceError, InvalidInputError
+from vertip.core.plant import PlantState
 from vertip.core.types import D435_640x480, Frame, Intrinsics
 from vertip.drivers.interfaces import CableReading, SlideState
 
 from .render import SceneRenderer
 from .world import SimWorld
+
+# A frame due for rendering: (n, plant state, capture time, hidden markers, NaN depth).
+_Job = tuple[int, PlantState, float, frozenset[str], bool]
 
 
 class _Device:
@@ -40,6 +46,8 @@ class SimCableActuators(_Device):
     def __init__(self, world: SimWorld, *, travel_mm: float | None = None):
         super().__init__(world)
         self.n_channels = world.geometry.n_cables
+        self.servo_ids = tuple(range(1, self.n_channels + 1))
+        self.reboots: list[tuple[int, ...]] = []
         self.travel_mm = float(travel_mm if travel_mm is not None else world.geometry.cable_travel_mm)
         self.timeouts = 0
         self._last_read: tuple[float, np.ndarray] | None = None
@@ -55,24 +63,29 @@ class SimCableActuators(_Device):
             raise CommunicationError(f"sim servo bus: channel(s) {ch} not responding")
 
     def close(self) -> None:
+        """Torque off and close."""
         with self._w.lock:
             self._w.advance()
             self._w.torque_on = False
             self._open = False
 
     def set_torque(self, on: bool) -> None:
+        """Torque on or off; CommunicationError on a simulated bus fault."""
         with self._w.lock:
             self._w.advance()
             self._bus()
             self._w.torque_on = bool(on)
 
     def write_displacements(self, q_mm: np.ndarray) -> np.ndarray:
+        """Command cable displacements (mm, + = released, one per channel); returns what was sent:
+        clipped to +-travel_mm and quantised to the servo tick. NaN/inf or a wrong shape: InvalidInputError,
+        nothing sent."""
         q = np.asarray(q_mm, dtype=float)
         if q.shape != (self.n_channels,):
             raise InvalidInputError(f"q_mm must have shape ({self.n_channels},), got {q.shape}")
         if not np.all(np.isfinite(q)):
             raise InvalidInputError("q_mm contains NaN or infinity; nothing was sent")
-        sent = np.clip(q, -self.travel_mm, self.travel_mm)
+        sent: np.ndarray = np.clip(q, -self.travel_mm, self.travel_mm)
         step = self._w.plant.params.mm_per_tick if hasattr(self._w.plant, "params") else 0.0
         if step > 0:
             sent = np.round(sent / step) * step
@@ -82,7 +95,26 @@ class SimCableActuators(_Device):
             self._w.q_goal = sent.copy()
         return sent
 
+    def reboot(self, ids: Iterable[int] | None = None) -> dict[int, int]:
+        """Torque off; a "lost" servo (``Faults.lose_servo``) stays silent; no hardware errors in sim."""
+        ids = self.servo_ids if ids is None else tuple(int(i) for i in ids)
+        bad = [i for i in ids if i not in self.servo_ids]
+        if bad:
+            raise InvalidInputError(f"reboot: servo id(s) {bad} are not on this bus (ids {list(self.servo_ids)})")
+        with self._w.lock:
+            self._w.advance()
+            self._check("cable actuators")
+            lost = sorted(i for i in ids if i - 1 in self._w.faults.lost_servos)
+            if lost:
+                raise CommunicationError(f"sim servo bus: servo(s) {lost} did not answer after reboot")
+            self._w.torque_on = False
+            self._w.faults.overloaded.difference_update(i - 1 for i in ids)  # a reboot clears the latch
+            self.reboots.append(ids)
+        return {i: 0 for i in ids}
+
     def read(self) -> CableReading:
+        """Held cable positions (mm), velocity (mm/s, from the last read), current (mA), temperature (C)
+        and hardware-error bytes at the world clock."""
         with self._w.lock:
             now = self._w.advance()
             self._bus()
@@ -92,9 +124,16 @@ class SimCableActuators(_Device):
             vel = (pos - self._last_read[1]) / (now - self._last_read[0])
         self._last_read = (now, pos)
         current = 40.0 + 35.0 * np.abs(pos) if self._w.torque_on else np.zeros_like(pos)
-        return CableReading(t_s=now, position_mm=pos, velocity_mm_s=vel, current_ma=current,
-                            temperature_c=np.full_like(pos, 36.0), hardware_error=(0,) * self.n_channels,
-                            torque_on=self._w.torque_on)
+        hw = tuple(0x20 if i in self._w.faults.overloaded else 0 for i in range(self.n_channels))
+        return CableReading(
+            t_s=now,
+            position_mm=pos,
+            velocity_mm_s=vel,
+            current_ma=current,
+            temperature_c=np.full_like(pos, 36.0),
+            hardware_error=hw,
+            torque_on=self._w.torque_on,
+        )
 
 
 class SimSlide(_Device):
@@ -113,12 +152,14 @@ class SimSlide(_Device):
             raise CommunicationError("sim slide: no 'ok' from GRBL within timeout")
 
     def close(self) -> None:
+        """Stop where the slide is and close."""
         with self._w.lock:
             self._w.advance()
             self._w.slide_target = self._w.slide_pos
             self._open = False
 
     def home(self) -> None:
+        """Start a homing cycle toward slide_min_mm at the homing feed (state() reads "homing")."""
         with self._w.lock:
             self._w.advance()
             self._port()
@@ -130,6 +171,8 @@ class SimSlide(_Device):
             w.slide_feed = self.homing_feed_mm_s
 
     def move_to(self, h_mm: float, feed_mm_s: float) -> float:
+        """Move to ``h_mm`` (mm along the insertion axis, clamped to the travel) at ``feed_mm_s`` (capped);
+        returns the clamped target. DeviceError when not homed or in feed hold."""
         h, f = float(h_mm), float(feed_mm_s)
         if not (math.isfinite(h) and math.isfinite(f)) or f <= 0:
             raise InvalidInputError(f"move_to needs finite h and feed > 0, got h={h_mm!r}, feed={feed_mm_s!r}")
@@ -147,12 +190,14 @@ class SimSlide(_Device):
             return target
 
     def feed_hold(self) -> None:
+        """Stop at once and hold (GRBL's ``!``); reset() leaves the hold."""
         with self._w.lock:
             self._w.advance()
             self._w.slide_hold = True
             self._w.slide_target = self._w.slide_pos
 
     def reset(self) -> None:
+        """Leave feed hold; the slide stays where it is (homing is kept)."""
         with self._w.lock:
             self._w.advance()
             self._port()
@@ -160,6 +205,7 @@ class SimSlide(_Device):
             self._w.slide_target = self._w.slide_pos
 
     def state(self) -> SlideState:
+        """Position (mm), status (homing/unhomed/hold/moving/idle) and homed flag at the world clock."""
         with self._w.lock:
             now = self._w.advance()
             w = self._w
@@ -177,15 +223,20 @@ class SimSlide(_Device):
 
 
 class SimPump(_Device):
+    """Suction pump: on or off (``world.pump_on``)."""
+
     def close(self) -> None:
+        """Pump off and close."""
         self._w.pump_on = False
         self._open = False
 
     def set(self, on: bool) -> None:
+        """Pump on or off."""
         self._check("pump")
         self._w.pump_on = bool(on)
 
     def is_on(self) -> bool:
+        """Whether the pump runs."""
         return self._w.pump_on
 
 
@@ -201,8 +252,15 @@ class SimCamera(_Device):
 
     MAX_WAIT_S = 0.01  # grabber poll bound: a clock may jump (manual clocks) or faults may change
 
-    def __init__(self, world: SimWorld, renderer: SceneRenderer, *, latency_s: float = 0.03,
-                 drop_rate: float = 0.0, threaded: bool = False):
+    def __init__(
+        self,
+        world: SimWorld,
+        renderer: SceneRenderer,
+        *,
+        latency_s: float = 0.03,
+        drop_rate: float = 0.0,
+        threaded: bool = False,
+    ):
         super().__init__(world)
         self.renderer = renderer
         self.intrinsics: Intrinsics = renderer.intrinsics
@@ -216,8 +274,12 @@ class SimCamera(_Device):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._fatal: Exception | None = None
+        # threaded: called before each render; the console sets it to wait (bounded) until its
+        # control thread is between ticks, so a render never competes with a tick for the GIL
+        self.render_gate: Callable[[], Any] | None = None
 
     def open(self) -> None:
+        """Start delivering frames (and the grabber thread when ``threaded``)."""
         self._open = True
         if self.threaded and self._thread is None:
             self._stop.clear()
@@ -226,6 +288,7 @@ class SimCamera(_Device):
             self._thread.start()
 
     def close(self) -> None:
+        """Stop delivering frames; joins the grabber thread."""
         self._open = False
         self._stop.set()
         thread, self._thread = self._thread, None
@@ -237,7 +300,7 @@ class SimCamera(_Device):
             return False
         return np.random.default_rng([self._w.seed, 7, n]).random() < self.drop_rate
 
-    def _due(self) -> tuple | None:
+    def _due(self) -> _Job | None:
         """The newest delivered frame newer than the cached one, snapshotted under the world lock:
         (n, plant state, capture time, hidden markers, NaN depth), or None."""
         w = self._w
@@ -256,16 +319,19 @@ class SimCamera(_Device):
             t_frame = w.frame_time(n)
             return n, w.snapshots[n], t_frame, w.faults.hidden_at(t_frame), w.faults.nan_at(t_frame)
 
-    def _render(self, job: tuple) -> Frame:
+    def _render(self, job: _Job) -> Frame:
         n, state, t_frame, hidden, nan = job
         c0 = time.thread_time()
-        rgb, depth = self.renderer.render(state, np.random.default_rng([self._w.seed, 11, n]), hidden=hidden,
-                                          nan_depth=nan)
+        rgb, depth = self.renderer.render(
+            state, np.random.default_rng([self._w.seed, 11, n]), hidden=hidden, nan_depth=nan
+        )
         self.render_cpu_s.append(time.thread_time() - c0)
         self.frames_rendered += 1
         return Frame(t_s=t_frame, seq=n, color_rgb=rgb, depth_mm=depth, intrinsics=self.intrinsics)
 
     def latest(self) -> Frame | None:
+        """The newest delivered RGB-D frame (depth mm, camera frame), None before the first or when closed;
+        a stopped grabber's error is raised here."""
         if not self._open:
             return None
         if self.threaded:
@@ -282,6 +348,8 @@ class SimCamera(_Device):
         w = self._w
         try:
             while not self._stop.is_set():
+                if self.render_gate is not None:
+                    self.render_gate()
                 job = self._due()
                 if job is not None:
                     frame = self._render(job)
@@ -296,7 +364,8 @@ class SimCamera(_Device):
 
 
 class SimEndoscope(_Device):
-    """Colour-only top view of the work plane. ``overlay(rgb, tip_mm, t_s)`` is the suction-pool hook."""
+    """Colour-only top view of the work plane. ``overlay(rgb, tip_mm, t_s)`` is the suction-field
+    hook: it draws the whole view, nozzle included; without it a grey disk marks the tip."""
 
     def __init__(self, world: SimWorld, *, intrinsics: Intrinsics = D435_640x480, mm_per_px: float = 0.25):
         super().__init__(world)
@@ -306,9 +375,11 @@ class SimEndoscope(_Device):
         self._seq = 0
 
     def close(self) -> None:
+        """Stop delivering frames."""
         self._open = False
 
     def latest(self) -> Frame | None:
+        """A fresh top view (colour only; ``mm_per_px`` on the work plane) at the world clock, None when closed."""
         if not self._open:
             return None
         import cv2
@@ -319,10 +390,11 @@ class SimEndoscope(_Device):
         k = self.intrinsics
         rgb = np.empty((k.height, k.width, 3), np.uint8)
         rgb[:] = (176, 120, 110)
-        if self.overlay is not None:
+        if self.overlay is not None:  # the overlay draws the field and the nozzle in it
             self.overlay(rgb, tip, now)
-        u = int(round(k.cx + tip[0] / self.mm_per_px))
-        v = int(round(k.cy + tip[1] / self.mm_per_px))
-        cv2.circle(rgb, (u, v), 14, (200, 200, 205), -1)
+        else:
+            u = int(round(k.cx + tip[0] / self.mm_per_px))
+            v = int(round(k.cy + tip[1] / self.mm_per_px))
+            cv2.circle(rgb, (u, v), 14, (200, 200, 205), -1)
         self._seq += 1
         return Frame(t_s=now, seq=self._seq, color_rgb=rgb, depth_mm=None, intrinsics=k)

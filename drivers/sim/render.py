@@ -8,9 +8,11 @@ so a 640x480 frame costs a few ms.
 Marker colours (RGB) and what the tracker thresholds on (see core/tracking.DEFAULT_MARKER_SPECS):
 seg1_tip green, seg2_tip magenta, tip_marker_1/2 blue (told apart by position along the tip).
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -30,7 +32,11 @@ BOARD_SQUARES = DEFAULT_BOARD.squares
 BOARD_SQUARE_MM = DEFAULT_BOARD.square_mm
 
 
-def look_at(eye_rcm, target_rcm, down_rcm=(0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(
+    eye_rcm: Sequence[float] | np.ndarray,
+    target_rcm: Sequence[float] | np.ndarray,
+    down_rcm: Sequence[float] | np.ndarray = (0.0, 0.0, 1.0),
+) -> np.ndarray:
     """camera_to_rcm H (4x4, p_rcm = H p_cam) of a camera at eye looking at target, image-down ~ down."""
     eye, target = np.asarray(eye_rcm, float), np.asarray(target_rcm, float)
     zc = target - eye
@@ -46,6 +52,7 @@ def look_at(eye_rcm, target_rcm, down_rcm=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 
 def make_board() -> cv2.aruco.CharucoBoard:
+    """The calibration ChArUco board (``DEFAULT_BOARD``) the renderer paints."""
     return DEFAULT_BOARD.board()
 
 
@@ -72,6 +79,9 @@ class RenderNoise:
 
 @dataclass
 class SceneRenderer:
+    """Paints the robot, its markers and the board as the eye-to-hand RGB-D camera at ``camera_to_rcm``
+    (4x4, p_rcm = H p_cam) sees them; depth in mm along the optical axis, 0 where nothing is."""
+
     camera_to_rcm: np.ndarray
     intrinsics: Intrinsics = D435_640x480
     board_to_rcm: np.ndarray = field(default_factory=default_board_to_rcm)
@@ -80,7 +90,7 @@ class SceneRenderer:
 
     def __post_init__(self) -> None:
         self._rcm_to_cam = np.linalg.inv(self.camera_to_rcm)
-        self._styles: dict[int, tuple[np.ndarray, list]] = {}
+        self._styles: dict[int, tuple[np.ndarray, list[tuple[int, ...]]]] = {}
         k = self.intrinsics
         self._bg_rgb = np.empty((k.height, k.width, 3), np.uint8)
         self._bg_rgb[:] = BENCH_RGB
@@ -90,10 +100,13 @@ class SceneRenderer:
 
     # ---- geometry -------------------------------------------------------------------------
     def to_cam(self, p_rcm: np.ndarray) -> np.ndarray:
+        """RCM points (..., 3) mm -> the camera frame (mm)."""
         p = np.asarray(p_rcm, float)
-        return p @ self._rcm_to_cam[:3, :3].T + self._rcm_to_cam[:3, 3]
+        out: np.ndarray = p @ self._rcm_to_cam[:3, :3].T + self._rcm_to_cam[:3, 3]
+        return out
 
     def project(self, p_cam: np.ndarray) -> np.ndarray:
+        """Camera-frame points (..., 3) mm -> pixel (u, v) (..., 2) through the pinhole intrinsics."""
         k = self.intrinsics
         z = np.maximum(p_cam[..., 2], 1e-6)
         return np.stack([k.fx * p_cam[..., 0] / z + k.cx, k.fy * p_cam[..., 1] / z + k.cy], axis=-1)
@@ -105,8 +118,14 @@ class SceneRenderer:
         img = make_board().generateImage((int(w_mm * px_per_mm), int(h_mm * px_per_mm)))
         img = cv2.copyMakeBorder(img, *(int(margin_mm * px_per_mm),) * 4, cv2.BORDER_CONSTANT, value=255)
         # board-plane mm -> image pixel of the board picture
-        corners_mm = np.array([[-margin_mm, -margin_mm], [w_mm + margin_mm, -margin_mm],
-                               [w_mm + margin_mm, h_mm + margin_mm], [-margin_mm, h_mm + margin_mm]])
+        corners_mm = np.array(
+            [
+                [-margin_mm, -margin_mm],
+                [w_mm + margin_mm, -margin_mm],
+                [w_mm + margin_mm, h_mm + margin_mm],
+                [-margin_mm, h_mm + margin_mm],
+            ]
+        )
         src = (corners_mm + margin_mm) * px_per_mm - 0.5  # pixel centres sit at +0.5
         p_rcm = np.c_[corners_mm, np.zeros(4), np.ones(4)] @ self.board_to_rcm.T
         dst = self.project(self.to_cam(p_rcm[:, :3]))
@@ -130,8 +149,16 @@ class SceneRenderer:
         self._bg_depth[vv, uu] = t.astype(np.float32)
 
     # ---- per frame ------------------------------------------------------------------------
-    def render(self, state: PlantState | None, rng: np.random.Generator, *, hidden: frozenset[str] = frozenset(),
-               nan_depth: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def render(
+        self,
+        state: PlantState | None,
+        rng: np.random.Generator,
+        *,
+        hidden: frozenset[str] = frozenset(),
+        nan_depth: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One RGB (h, w, 3) uint8 and depth (h, w) float32 mm image of ``state`` (None: the empty bench),
+        with this renderer's noise; ``hidden`` markers are left out, ``nan_depth`` blanks the depth."""
         rgb = self._bg_rgb.copy()
         depth = self._bg_depth.copy()
         if state is not None:
@@ -165,12 +192,12 @@ class SceneRenderer:
             cv2.line(rgb, p1[i], p2[i], colours[i], th[i], cv2.LINE_8, 4)
             cv2.line(depth, p1[i], p2[i], z[i], th[i], cv2.LINE_8, 4)
 
-    def _stroke_style(self, n_seg: int) -> tuple[np.ndarray, list]:
+    def _stroke_style(self, n_seg: int) -> tuple[np.ndarray, list[tuple[int, ...]]]:
         """Per stroke radius (mm) and shaded colour, cached per stroke count (fixed per plant)."""
         style = self._styles.get(n_seg)
         if style is None:
             radius = np.array([5.0] + [TUBE_RADIUS_MM] * (n_seg - 2) + [NOZZLE_RADIUS_MM])
-            colours = []
+            colours: list[tuple[int, ...]] = []
             for i in range(n_seg):
                 col = SHAFT_RGB if i == 0 else TUBE_RGB
                 shade = 0.8 + 0.2 * math.cos(i * 0.7)
@@ -178,7 +205,16 @@ class SceneRenderer:
             style = self._styles[n_seg] = (radius, colours)
         return style
 
-    def _draw_sphere(self, rgb, depth, c_cam, radius_mm, col, rng, bias) -> None:
+    def _draw_sphere(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        c_cam: np.ndarray,
+        radius_mm: float,
+        col: Sequence[int],
+        rng: np.random.Generator,
+        bias: float,
+    ) -> None:
         k = self.intrinsics
         if c_cam[2] <= radius_mm + 1:
             return

@@ -4,12 +4,15 @@ Every sim driver calls :meth:`SimWorld.advance` first, so the world runs in real
 server (clock = time.monotonic) and faster than real time under a manual clock (benchmarks,
 tests). Thread-safe: the server calls the camera from a worker thread.
 """
+
 from __future__ import annotations
 
 import math
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,12 +29,13 @@ SNAPSHOTS_KEPT = 64
 class Faults:
     """Fault injection. Times are on the world clock; ``clear()`` removes every fault."""
 
-    world: "SimWorld"
+    world: SimWorld
     occlusions: dict[str, tuple[float, float]] = field(default_factory=dict)
     camera_stopped_at: float | None = None
     lost_servos: set[int] = field(default_factory=set)
     serial_timeouts: int = 0
     nan_until: tuple[float, float] | None = None
+    overloaded: set[int] = field(default_factory=set)  # channels latched in hardware error (bit 5)
 
     def occlude(self, marker: str, duration_s: float) -> None:
         """Hide a marker from the camera for duration_s from now."""
@@ -52,6 +56,13 @@ class Faults:
             raise InvalidInputError(f"channel must be in 0..{self.world.geometry.n_cables - 1}, got {channel}")
         self.lost_servos.add(int(channel))
 
+    def overload(self, channel: int) -> None:
+        """A servo latches an overload hardware error (status bit 5, as an XM430 does) and drops its
+        torque; only a reboot clears it (``clear()`` does not: the servo keeps it until rebooted)."""
+        if not 0 <= int(channel) < self.world.geometry.n_cables:
+            raise InvalidInputError(f"channel must be in 0..{self.world.geometry.n_cables - 1}, got {channel}")
+        self.overloaded.add(int(channel))
+
     def serial_timeout(self, n_calls: int = 1) -> None:
         """The next n_calls actuator/slide calls time out (CommunicationError)."""
         self.serial_timeouts += int(n_calls)
@@ -62,6 +73,7 @@ class Faults:
         self.nan_until = (now, now + float(duration_s))
 
     def clear(self) -> None:
+        """Remove every fault but latched overloads (a servo keeps those until rebooted)."""
         self.occlusions.clear()
         self.camera_stopped_at = None
         self.lost_servos.clear()
@@ -70,13 +82,16 @@ class Faults:
 
     # ---- queries used by the drivers ------------------------------------------------------
     def hidden_at(self, t_s: float) -> frozenset[str]:
+        """Markers occluded at world time ``t_s`` (s)."""
         # a copy: another thread (API, camera grabber) may add an occlusion meanwhile
         return frozenset(m for m, (a, b) in list(self.occlusions.items()) if a <= t_s < b)
 
     def nan_at(self, t_s: float) -> bool:
+        """Whether a frame captured at ``t_s`` (s) has NaN depth."""
         return self.nan_until is not None and self.nan_until[0] <= t_s < self.nan_until[1]
 
     def take_timeout(self) -> bool:
+        """Consume one pending serial timeout: True if this call should time out."""
         if self.serial_timeouts > 0:
             self.serial_timeouts -= 1
             return True
@@ -86,8 +101,15 @@ class Faults:
 class SimWorld:
     """Plant + actuator goals + slide kinematics, advanced lazily to clock()."""
 
-    def __init__(self, geometry: RobotGeometry, plant: Plant | None = None, *, clock: Callable[[], float],
-                 camera_fps: float = 20.0, seed: int = 0):
+    def __init__(
+        self,
+        geometry: RobotGeometry,
+        plant: Plant | None = None,
+        *,
+        clock: Callable[[], float],
+        camera_fps: float = 20.0,
+        seed: int = 0,
+    ):
         if not (camera_fps > 0 and math.isfinite(camera_fps)):
             raise InvalidInputError(f"camera_fps must be > 0, got {camera_fps}")
         self.geometry = geometry
@@ -112,11 +134,20 @@ class SimWorld:
         self.snapshots: dict[int, PlantState] = {}
         self.plant.reset(self.q_held, self.slide_pos)
         self.snapshots[0] = self.plant.state
+        # wall seconds each thread spent in advance() (physics, or waiting for another thread's):
+        # the console's tick subtracts its own share, a cost a real rig does not have
+        self._physics_s: dict[int, float] = {}
+
+    def physics_s(self) -> float:
+        """Wall seconds the calling thread has spent in :meth:`advance` so far."""
+        return self._physics_s.get(threading.get_ident(), 0.0)
 
     def now(self) -> float:
+        """The world clock (s)."""
         return float(self.clock())
 
     def frame_time(self, n: int) -> float:
+        """Capture time (s, world clock) of camera frame ``n``."""
         return self.t0 + n / self.fps
 
     def _step(self, dt: float) -> None:
@@ -133,6 +164,14 @@ class SimWorld:
 
     def advance(self) -> float:
         """Integrate the plant up to clock(); record the state at every frame capture time."""
+        t0 = time.perf_counter()
+        try:
+            return self._advance()
+        finally:
+            me = threading.get_ident()
+            self._physics_s[me] = self._physics_s.get(me, 0.0) + time.perf_counter() - t0
+
+    def _advance(self) -> float:
         with self.lock:
             now = self.now()
             if now - self.t > 2.0:  # long idle: settle in one big step, then resume fine steps
@@ -151,7 +190,9 @@ class SimWorld:
                             del self.snapshots[k]
             return now
 
-    def ground_truth(self) -> dict:
+    def ground_truth(self) -> dict[str, Any]:
+        """True state at the world clock: segment tips (mm, RCM), tip angle (deg), psi (rad), slide h (mm),
+        marker centres (mm, RCM)."""
         with self.lock:
             self.advance()
             s = self.plant.state

@@ -1,8 +1,9 @@
 """Suction endpoints: image upload/capture, image->surface calibration, planning, start.
 
 Planning and decoding run in the planning executor, never on the event loop. The core
-algorithms live in vertip.core.suction (suction engineer); this router only adapts them.
+algorithms live in vertip.core.suction; this router only adapts them.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -16,12 +17,14 @@ import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 
-from vertip.core.errors import InvalidInputError
-from vertip.server.deps import AppContext, ctx, require_control, require_token
-from vertip.server.errors import NotFound, PayloadTooLarge, UnsupportedMedia
+from vertip.server.api import suction_field, suction_summary
+from vertip.server.deps import AppContext, ctx, lease_header, may_touch_shared_view, require_token, take_control
+from vertip.server.errors import NotFound, PayloadTooLarge, UnsupportedMedia, field_error
 from vertip.server.models import CalibrationRequest, PlanRequest, SuctionStartRequest
 
 router = APIRouter(prefix="/api/suction", tags=["suction"], dependencies=[Depends(require_token)])
+router.include_router(suction_field.router)  # /api/suction/field (the simulated surgical field)
+router.include_router(suction_summary.router)  # /api/suction/summary/{run_id}
 _ids = itertools.count(1)
 MAX_IMAGES = 16
 SHARE_BYTES = 4_000_000  # images this big go to the planner through shared memory, not a pickle
@@ -39,6 +42,7 @@ class SharedImage:
         np.copyto(self.array, rgb)
 
     def spec(self) -> tuple[str, tuple[int, ...], str]:
+        """What the planner process needs to map the image: shared-memory name, shape, dtype string."""
         return self.shm.name, tuple(self.array.shape), self.array.dtype.str
 
     def release(self) -> None:
@@ -62,7 +66,7 @@ def plan_from_shared(geometry, spec: tuple, calibration: Any, body: Any) -> dict
     name, shape, dtype = spec
     shm = shared_memory.SharedMemory(name=name)
     try:  # owned (and unlinked) by the API process, not by this worker
-        resource_tracker.unregister(shm._name, "shared_memory")
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
     except Exception:
         pass
     try:
@@ -73,25 +77,36 @@ def plan_from_shared(geometry, spec: tuple, calibration: Any, body: Any) -> dict
 
 
 async def plan_image(c: AppContext, im: dict[str, Any], body: Any) -> dict[str, Any]:
+    """Plan suction on a stored image (``im``) with the request ``body``, on the planner pool; image passed through
+    shared memory when large."""
     import concurrent.futures
 
     from vertip.server.suction_adapter import make_plan
 
     if im.get("shared") is not None and isinstance(planner(c), concurrent.futures.ProcessPoolExecutor):
         return await run_planner(c, plan_from_shared, c.config.geometry, im["shared"].spec(), im["calibration"], body)
-    return await run_planner(c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, body)
+    return await run_planner(
+        c, make_plan, c.config.geometry, {"rgb": im["rgb"], "calibration": im["calibration"]}, body
+    )
 
 
 @dataclass
 class Store:
+    """Uploaded/captured images (at most ``MAX_IMAGES``, oldest dropped) and the plans made on them, by id."""
+
     images: dict[str, dict[str, Any]] = field(default_factory=dict)
     plans: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def add_image(self, rgb: np.ndarray, source: str, calibration: Any = None) -> str:
+        """Store an RGB image (H, W, 3 uint8) and return its new id; large images go to shared memory."""
         iid = f"i{next(_ids)}"
         shared = SharedImage(rgb) if rgb.nbytes >= SHARE_BYTES else None
-        self.images[iid] = {"rgb": rgb if shared is None else shared.array, "source": source,
-                            "calibration": calibration, "shared": shared}
+        self.images[iid] = {
+            "rgb": rgb if shared is None else shared.array,
+            "source": source,
+            "calibration": calibration,
+            "shared": shared,
+        }
         while len(self.images) > MAX_IMAGES:
             old = self.images.pop(next(iter(self.images)))
             if old["shared"] is not None:
@@ -99,18 +114,23 @@ class Store:
         return iid
 
     def close(self) -> None:
+        """Release every image's shared memory and forget the images."""
         for im in self.images.values():
             if im["shared"] is not None:
                 im["shared"].release()
         self.images.clear()
 
     def image(self, iid: str) -> dict[str, Any]:
+        """The stored image ``iid``; raises NotFound (404) for an unknown id."""
         im = self.images.get(iid)
         if im is None:
-            raise NotFound(f"no image {iid!r}; upload one (POST /api/suction/image) or capture (POST /api/suction/capture)")
+            raise NotFound(
+                f"no image {iid!r}; upload one (POST /api/suction/image) or capture (POST /api/suction/capture)"
+            )
         return im
 
     def plan(self, pid: str) -> dict[str, Any]:
+        """The stored plan ``pid``; raises NotFound (404) for an unknown id."""
         p = self.plans.get(pid)
         if p is None:
             raise NotFound(f"no plan {pid!r}; make one with POST /api/suction/plan")
@@ -118,6 +138,7 @@ class Store:
 
 
 def store(c: AppContext) -> Store:
+    """The app's suction store, created on first use."""
     if c.suction is None:
         c.suction = Store()
     return c.suction
@@ -155,8 +176,9 @@ def planner(c: AppContext):
         import multiprocessing
 
         try:
-            c.planner = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                               initializer=_background_priority)
+            c.planner = concurrent.futures.ProcessPoolExecutor(
+                1, mp_context=multiprocessing.get_context("spawn"), initializer=_background_priority
+            )
         except Exception:
             c.planner = c.executor
     return c.planner
@@ -172,13 +194,14 @@ async def _in_executor(c: AppContext, fn, *args):
 
 
 def _decode(data: bytes, max_bytes: int) -> np.ndarray:
-    from vertip.core.suction.image import decode_image
+    from vertip.core.suction.image import ImageTooLarge, UnsupportedImage, decode_image
+
     try:
         return decode_image(data, max_bytes=max_bytes)
-    except InvalidInputError as exc:
-        if "could not decode" in str(exc) or "empty" in str(exc):
-            raise UnsupportedMedia(f"upload is not a readable image: {exc}") from None
-        raise
+    except ImageTooLarge as exc:
+        raise field_error(str(exc), "file", PayloadTooLarge) from None
+    except UnsupportedImage as exc:
+        raise field_error(f"upload is not a readable image: {exc}", "file", UnsupportedMedia) from None
 
 
 def _multipart_file(body: bytes, content_type: str) -> bytes:
@@ -186,7 +209,7 @@ def _multipart_file(body: bytes, content_type: str) -> bytes:
     pure-Python multipart parser would hold the GIL for seconds on a 4K PNG and stall the loop)."""
     m = re.search(r'boundary="?([^";]+)"?', content_type)
     if not m:
-        raise InvalidInputError("multipart body without a boundary")
+        raise field_error("multipart body without a boundary", "file")
     b = b"--" + m.group(1).encode()
     start = body.find(b)
     while start >= 0:
@@ -198,17 +221,30 @@ def _multipart_file(body: bytes, content_type: str) -> bytes:
         if nxt < 0:
             break
         if b"filename=" in head or b'name="file"' in head:
-            return body[head_end + 4:nxt]
+            return body[head_end + 4 : nxt]
         start = nxt + 2
-    raise InvalidInputError("multipart body has no 'file' part: send the image as form field 'file'")
+    raise field_error("multipart body has no 'file' part: send the image as form field 'file'", "file")
 
 
-@router.post("/image", status_code=201, openapi_extra={"requestBody": {"content": {
-    "multipart/form-data": {"schema": {"type": "object", "properties": {"file": {"type": "string", "format": "binary"}}}},
-    "image/png": {"schema": {"type": "string", "format": "binary"}},
-    "image/jpeg": {"schema": {"type": "string", "format": "binary"}}}}})
-async def upload(request: Request, c: AppContext = Depends(ctx), _=Depends(require_control)):
-    """Upload an endoscope image: multipart field ``file``, or the raw PNG/JPEG bytes as the body."""
+@router.post(
+    "/image",
+    status_code=201,
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "multipart/form-data": {
+                    "schema": {"type": "object", "properties": {"file": {"type": "string", "format": "binary"}}}
+                },
+                "image/png": {"schema": {"type": "string", "format": "binary"}},
+                "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+            }
+        }
+    },
+)
+async def upload(request: Request, c: AppContext = Depends(ctx), _=Depends(lease_header)):
+    """Upload an endoscope image: multipart field ``file``, or the raw bytes as the body (PNG, JPEG,
+    WebP, BMP, TIFF, GIF or PNM; its pixel size is checked from the header before decoding)."""
+    take_control(c, request)
     cap = c.config.max_image_bytes
     buf = bytearray()
     async for chunk in request.stream():
@@ -225,15 +261,19 @@ async def upload(request: Request, c: AppContext = Depends(ctx), _=Depends(requi
 
 
 @router.post("/capture", status_code=201)
-async def capture(c: AppContext = Depends(ctx), _=Depends(require_control)):
+async def capture(request: Request, c: AppContext = Depends(ctx), _=Depends(lease_header)):
+    """Capture an endoscope frame into the store (201: image id, size in px, whether calibrated). 409 when another
+    client holds control or the state does not allow it."""
+    take_control(c, request)
     rgb, calib = await _in_executor(c, c.loop.capture_endoscope)  # never on the control thread
     iid = store(c).add_image(rgb, "endoscope", calib)
-    return {"image_id": iid, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]),
-            "calibrated": calib is not None}
+    return {"image_id": iid, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]), "calibrated": calib is not None}
 
 
 @router.get("/image/{iid}")
 async def get_image(iid: str, overlay: bool = Query(False), c: AppContext = Depends(ctx)):
+    """A stored image as PNG, optionally with the latest plan's mask and path (image px) drawn on it. 404 for an unknown
+    id."""
     im = store(c).image(iid)
 
     def render() -> bytes:
@@ -254,26 +294,52 @@ async def get_image(iid: str, overlay: bool = Query(False), c: AppContext = Depe
 
 
 @router.post("/calibration")
-async def calibration(body: CalibrationRequest, c: AppContext = Depends(ctx), _=Depends(require_control)):
+async def calibration(
+    request: Request, body: CalibrationRequest, c: AppContext = Depends(ctx), _=Depends(lease_header)
+):
+    """Fit the image-px -> RCM-frame (mm, x/y) homography from point pairs and attach it to the image(s). 422 when the
+    lists differ in length or the fit is degenerate, 404 for an unknown image; 409 when another client holds control or
+    the state does not allow it."""
+    take_control(c, request)
     if len(body.pixels) != len(body.rcm_mm):
-        raise InvalidInputError(f"pixels ({len(body.pixels)}) and rcm_mm ({len(body.rcm_mm)}) need the same length")
-    px = np.asarray(body.pixels, float)
-    mm = np.asarray([p[:2] for p in body.rcm_mm], float)
-    if any(len(p) not in (2, 3) for p in body.rcm_mm) or not np.all(np.isfinite(mm)):
-        raise InvalidInputError("rcm_mm entries must be [x, y] or [x, y, z] finite numbers")
-    from vertip.core.suction import fit_homography
-    result = await _in_executor(c, fit_homography, px, mm)
+        raise field_error(f"pixels ({len(body.pixels)}) and rcm_mm ({len(body.rcm_mm)}) need the same length", "rcm_mm")
     s = store(c)
     ids = [body.image_id] if body.image_id else list(s.images)
     for iid in ids:
+        s.image(iid)  # 404 before the fit
+    px = np.asarray(body.pixels, float)
+    mm = np.asarray([p[:2] for p in body.rcm_mm], float)
+    from vertip.core.suction import fit_homography
+
+    def fit():
+        try:
+            with np.errstate(all="ignore"):
+                r = fit_homography(px, mm)
+        except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, FloatingPointError) as exc:
+            raise field_error(
+                f"no homography fits these points ({type(exc).__name__}: {exc}); give 4 or more "
+                "distinct pixels, no 3 of them on one line",
+                "pixels",
+            ) from None
+        if not np.all(np.isfinite(np.asarray(r.H, float))) or not np.isfinite(r.rms_px):
+            raise field_error("the points are degenerate (collinear or repeated): the fit is not finite", "pixels")
+        return r
+
+    result = await _in_executor(c, fit)
+    for iid in ids:
         s.image(iid)["calibration"] = result
-    return {"reprojection_error_px": float(result.rms_px), "reprojection_max_px": float(result.max_px),
-            "transfer_error_mm": float(result.rms_mm), "homography": np.asarray(result.H).tolist(),
-            "applied_to": ids}
+    return {
+        "reprojection_error_px": float(result.rms_px),
+        "reprojection_max_px": float(result.max_px),
+        "transfer_error_mm": float(result.rms_mm),
+        "homography": np.asarray(result.H).tolist(),
+        "applied_to": ids,
+    }
 
 
 @router.post("/plan")
-async def plan(body: PlanRequest, c: AppContext = Depends(ctx)):
+async def plan(request: Request, body: PlanRequest, c: AppContext = Depends(ctx), _=Depends(lease_header)):
+    """Plan on an image (no motion); drawn in the shared 3-D scene only for the lease holder."""
     s = store(c)
     im = s.image(body.image_id)
     plan_d = await plan_image(c, im, body)
@@ -282,8 +348,14 @@ async def plan(body: PlanRequest, c: AppContext = Depends(ctx)):
     s.plans[pid] = plan_d
     while len(s.plans) > MAX_IMAGES:
         s.plans.pop(next(iter(s.plans)))
-    if c.scene is not None and plan_d.get("path_rcm_mm"):
+    if c.scene is not None and plan_d.get("path_rcm_mm") and may_touch_shared_view(c, request):
         c.scene.set_suction(np.asarray(plan_d["path_rcm_mm"]), plan_d.get("region_rcm_mm"))
+    if (
+        getattr(c, "endoscope_hub", None) is not None
+        and s.image(body.image_id)["source"] == "endoscope"
+        and may_touch_shared_view(c, request)
+    ):
+        c.endoscope_hub.show_plan(plan_d)  # viewers see the plan on the live view
     return _jsonable({k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")})
 
 
@@ -302,9 +374,13 @@ def _jsonable(o):
 
 
 @router.post("/start", status_code=201)
-async def start(body: SuctionStartRequest, c: AppContext = Depends(ctx), client_id: str = Depends(require_control)):
+async def start(request: Request, body: SuctionStartRequest, c: AppContext = Depends(ctx), _=Depends(lease_header)):
+    """Start a suction run on a plan (201), replanning first if flow, depth or speed changed. 404 for an unknown plan;
+    409 when another client holds control or the state does not allow it."""
+    client_id = take_control(c, request)
     from vertip.server.states import Request as Req
     from vertip.server.suction_adapter import make_suction_spec, needs_replan
+
     s = store(c)
     plan_d = s.plan(body.plan_id)
     changes = needs_replan(plan_d, body)
@@ -316,4 +392,12 @@ async def start(body: SuctionStartRequest, c: AppContext = Depends(ctx), client_
         s.plans[plan_d["plan_id"]] = plan_d = new
     spec = make_suction_spec(c.config.geometry, plan_d, body, client_id)
     snap = await c.loop.request(Req.RUN, spec)
+    rig = getattr(c.loop, "rig", None)
+    has_endoscope = rig is not None and (
+        getattr(rig, "has_endoscope", None) or getattr(rig, "endoscope", None) is not None
+    )
+    if s.image(plan_d["image_id"])["source"] == "endoscope" and has_endoscope:
+        from vertip.server.endoscope_stream import hub_of
+
+        hub_of(c).watch_run(snap["run"]["run_id"], plan_d)  # measured remaining blood -> stop when cleared
     return {"run_id": snap["run"]["run_id"], "recording_id": snap["run"]["recording_id"], "run": snap["run"]}

@@ -1,4 +1,5 @@
 """IK speed and accuracy: the paper's Algorithm 1 against the exact verticalised IK."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,6 +9,7 @@ import numpy as np
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add this bench's command-line options to ``p``."""
     p.add_argument("--repeats", type=int, default=5, help="timing repeats (best of)")
 
 
@@ -21,6 +23,8 @@ def _best(fn, repeats: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
+    """Time the IK solvers (Algorithm 1, batched exact, per-point) on the paper trajectories (RCM frame, mm); best of
+    ``--repeats``, times in s."""
     from vertip.core.config import DEFAULT_GEOMETRY as g
     from vertip.core.ik import PointIK, ik_vertical
     from vertip.core.ik_paper import PointCloudLibrary, algorithm1
@@ -34,17 +38,19 @@ def run(args: argparse.Namespace) -> dict:
     lib_s = time.perf_counter() - t_lib0
     repeats = max(1, args.repeats)
     alg1_s = _best(lambda: algorithm1(g, lib, pts_alg1), min(repeats, 3))
-    exact_s = _best(lambda: ik_vertical(g, pts), repeats)
+    exact_s = _best(lambda: ik_vertical(g, pts, project=True), repeats)
     single = PointIK(g)
     sub = pts[:2000].tolist()
     single_s = _best(lambda: [single.solve(x, y, z) for x, y, z in sub], repeats)
 
     res_alg1 = algorithm1(g, lib, pts_alg1)
     err_alg1 = np.linalg.norm(forward(g, res_alg1.psi_rad, res_alg1.h_mm).tip_mm - pts_alg1, axis=1)
-    res = ik_vertical(g, pts)
+    res = ik_vertical(g, pts, project=True)
     err_exact = np.linalg.norm(forward(g, res.psi_rad, res.h_mm).tip_mm - pts, axis=1)[res.reachable]
     single_sol = np.array([single.solve(*p) for p in pts[:200]])
-    single_err = float(np.max(np.linalg.norm(forward(g, single_sol[:, :4], single_sol[:, 4]).tip_mm - pts[:200], axis=1)))
+    single_err = float(
+        np.max(np.linalg.norm(forward(g, single_sol[:, :4], single_sol[:, 4]).tip_mm - pts[:200], axis=1))
+    )
     alg1_us = alg1_s / len(pts_alg1) * 1e6
     exact_us = exact_s / len(pts) * 1e6
     single_us = single_s / len(sub) * 1e6

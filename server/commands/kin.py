@@ -1,4 +1,5 @@
 """`vertip kin fk|ik`: forward and inverse kinematics from the command line."""
+
 from __future__ import annotations
 
 import argparse
@@ -9,6 +10,7 @@ import numpy as np
 
 
 def register(sub) -> None:
+    """Add ``vertip kin fk`` (angles in rad, h in mm) and ``vertip kin ik`` (target in the RCM frame, mm) to the CLI."""
     kin = sub.add_parser("kin", help="forward / inverse kinematics")
     ksub = kin.add_subparsers(dest="kin_command", required=True)
     fk = ksub.add_parser("fk", help="tip pose and cable displacements from (theta, phi) per segment")
@@ -42,14 +44,17 @@ def _fk(args: argparse.Namespace) -> int:
 
     psi = np.array([args.theta1, args.phi1, args.theta2, args.phi2])
     pose = forward(g, psi, args.h, model=args.model)
-    return _emit(args, {
-        "tip_mm": pose.tip_mm.round(9).tolist(),
-        "rotation": pose.tip_rotation.round(12).tolist(),
-        "tip_angle_deg": float(pose.tip_angle_deg),
-        "segment_tips_mm": pose.seg_tips_mm.round(9).tolist(),
-        "cables_mm": cables_from_config(g, psi).round(9).tolist(),
-        "model": args.model,
-    })
+    return _emit(
+        args,
+        {
+            "tip_mm": pose.tip_mm.round(9).tolist(),
+            "rotation": pose.tip_rotation.round(12).tolist(),
+            "tip_angle_deg": float(pose.tip_angle_deg),
+            "segment_tips_mm": pose.seg_tips_mm.round(9).tolist(),
+            "cables_mm": cables_from_config(g, psi).round(9).tolist(),
+            "model": args.model,
+        },
+    )
 
 
 def _ik(args: argparse.Namespace) -> int:
@@ -58,7 +63,7 @@ def _ik(args: argparse.Namespace) -> int:
     from vertip.core.kinematics import cables_from_config, forward
 
     target = np.array([args.x, args.y, args.z])
-    exact = ik_vertical(g, target)
+    exact = ik_vertical(g, target, project=True)  # reports reachability
     reachable = bool(exact.reachable)
     if args.method == "exact":
         psi, h = exact.psi_rad, float(exact.h_mm)
@@ -70,12 +75,19 @@ def _ik(args: argparse.Namespace) -> int:
     pose = forward(g, psi, h)
     tip = pose.tip_mm
     th1, ph1, th2, ph2 = (float(v) for v in psi)
-    return _emit(args, {
-        "theta1": th1, "phi1": ph1, "theta2": th2, "phi2": ph2, "h": h,
-        "cables_mm": cables_from_config(g, psi).round(9).tolist(),
-        "reachable": reachable,
-        "projected_tip_mm": np.asarray(tip).round(9).tolist(),
-        "error_mm": float(np.linalg.norm(np.asarray(tip) - target)),
-        "method": args.method,
-        "tip_angle_deg": float(pose.tip_angle_deg),
-    })
+    return _emit(
+        args,
+        {
+            "theta1": th1,
+            "phi1": ph1,
+            "theta2": th2,
+            "phi2": ph2,
+            "h": h,
+            "cables_mm": cables_from_config(g, psi).round(9).tolist(),
+            "reachable": reachable,
+            "projected_tip_mm": np.asarray(tip).round(9).tolist(),
+            "error_mm": float(np.linalg.norm(np.asarray(tip) - target)),
+            "method": args.method,
+            "tip_angle_deg": float(pose.tip_angle_deg),
+        },
+    )

@@ -1,0 +1,1 @@
+"""Simulated plants behind the ``Plant`` protocol and the scenario registry (see registry.py)."""
