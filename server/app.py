@@ -19,6 +19,7 @@ from vertip.server.deps import AppContext
 from vertip.server.errors import SafeJSONResponse, install_handlers
 from vertip.server.hosts import LOOPBACK_NAMES, host_name
 from vertip.server.loop import ControlLoop
+from vertip.server.loop_lag import InFlightMiddleware, LoopLag
 from vertip.server.pipeline import Pipeline, default_pipeline
 from vertip.server.recording import software_version
 from vertip.server.telemetry import Hub
@@ -281,6 +282,7 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
         executor=concurrent.futures.ThreadPoolExecutor(
             2, thread_name_prefix="vertip-plan", initializer=_background_thread
         ),
+        loop_lag=LoopLag(),
     )
 
     @contextlib.asynccontextmanager
@@ -318,9 +320,11 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
         # not inside the first upload while telemetry is streaming.
         await asyncio.get_running_loop().run_in_executor(None, _warm_imports)
         await loop.start()
+        context.loop_lag.start()
         try:
             yield
         finally:
+            context.loop_lag.stop()
             for rp in list(context.replays.values()):
                 rp.control("stop")
             await loop.stop()
@@ -362,6 +366,7 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
     _mount_web(app)
     _mount_schema(app)
     app.add_middleware(RefusedRequestsGrantNothing)
+    app.add_middleware(InFlightMiddleware, lag=context.loop_lag)
     app.add_middleware(BodyLimit, max_bytes=config.max_body_bytes, upload_max_bytes=config.max_image_bytes + 65536)
     bind = () if config.host in ("0.0.0.0", "::", "") else (config.host,)
     app.add_middleware(SameOrigin, allowed_hosts=LOOPBACK_NAMES + bind + tuple(getattr(config, "allowed_hosts", ())))

@@ -32,6 +32,7 @@ class AppContext:
     planner: Any = None  # process pool for suction planning (created on first plan)
     # GET /api/status body for (snapshot object, lease holder); the snapshot is kept, not its id()
     status_cache: tuple | None = None
+    loop_lag: Any = None  # server/loop_lag.py: how late this process's event loop runs (telemetry fan-out)
 
 
 # Dependencies are async on purpose: FastAPI runs sync ones in its threadpool, one thread hop

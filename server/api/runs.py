@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 
@@ -46,6 +48,20 @@ def build_trajectory(c: AppContext, body: TrajectoryRequest):
         raise
 
 
+async def prepare_trajectory(c: AppContext, body: TrajectoryRequest):
+    """``build_trajectory`` and ``reach_report`` in the worker threads: resampling and IK of a
+    trajectory take 10-30 ms of CPU, which on the event loop held every viewer's telemetry (a
+    30 Hz viewer loses its slot after 33 ms)."""
+
+    def work():
+        traj = build_trajectory(c, body)
+        return traj, reach_report(c, traj)
+
+    if c.executor is None:
+        return work()
+    return await asyncio.get_running_loop().run_in_executor(c.executor, work)
+
+
 def reach_report(c: AppContext, traj) -> tuple[bool, dict]:
     """Whether every trajectory point (RCM frame, mm) is reachable by the verticalised IK, and the IK report."""
     ik = ik_vertical(c.config.geometry, traj.points_mm, project=True)
@@ -71,8 +87,7 @@ async def trajectories(c: AppContext = Depends(ctx)):
 @router.post("/trajectories/preview")
 async def preview(request: Request, body: TrajectoryRequest, c: AppContext = Depends(ctx), _=Depends(lease_header)):
     """Preview a trajectory; it is drawn in the shared 3-D scene only for the lease holder."""
-    traj = build_trajectory(c, body)
-    ok, rep = reach_report(c, traj)
+    traj, (ok, rep) = await prepare_trajectory(c, body)
     if c.scene is not None and may_touch_shared_view(c, request):
         c.scene.set_planned_path(traj.points_mm)
     return {
@@ -92,8 +107,7 @@ async def start_run(request: Request, body: RunRequest, c: AppContext = Depends(
     """Start a tracking run on a named or custom trajectory (201 with the run). 422 when a point leaves the verticalised
     workspace; 409 when another client holds control or the state does not allow it."""
     client_id = take_control(c, request)
-    traj = build_trajectory(c, body)
-    ok, rep = reach_report(c, traj)
+    traj, (ok, rep) = await prepare_trajectory(c, body)
     if not ok:
         raise _field_error(
             f"trajectory leaves the verticalised workspace: {rep}", "points_mm" if body.name == "custom" else "name"

@@ -29,6 +29,8 @@ def full_status(c: AppContext, snap: dict | None = None) -> dict:
     snap = dict(snap if snap is not None else c.loop.snapshot)
     snap["loop"] = c.loop.loop_stats()
     snap["telemetry"] = c.hub.stats()
+    if c.loop_lag is not None:
+        snap["telemetry"]["event_loop"] = c.loop_lag.stats()
     snap["control"] = {"holder": c.lease.holder(), "lease_s": c.lease.lease_s}
     snap["viser_url"] = c.viser_url
     snap["events"] = list(c.loop.events)[-20:]
