@@ -29,17 +29,27 @@ from .errors import InvalidInputError
 from .tracking import tip_angle_from_markers_deg
 from .types import MARKERS, Measurement, TipState
 
+FRAME_DT_DEFAULT_S = 0.05  # until two frames were seen: a 20 fps camera (the paper's)
+FRAME_DT_MIN_S, FRAME_DT_MAX_S = 1.0 / 240.0, 0.2  # beyond: a gap, not a frame interval
+
 
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Tip estimator tuning: noise levels (mm, mm/s^2), the innovation gate (mm) and time constants (s)."""
 
-    accel_sigma_mm_s2: float = 400.0  # white-acceleration process noise
+    # White-acceleration process noise (mm/s^2). None: ``frame_velocity_sigma_mm_s`` divided by the
+    # measured camera frame interval, so the filter follows the same number of frames at any camera
+    # rate. Measured on the fast star (11.25 s, 47.6 mm/s, `paper` plant, ground truth): at 60 fps
+    # a fixed 400 lagged the corners (0.71 mm / 0.58 deg), ~1300 gives 0.44 mm / 0.47 deg; at 20 fps
+    # 1500 doubled the estimate's p95 error (1.07 -> 1.79 mm), ~440 keeps it.
+    accel_sigma_mm_s2: float | None = None
+    frame_velocity_sigma_mm_s: float = 22.0  # velocity random walk per camera frame
     meas_sigma_mm: float = 0.6
     pseudo_sigma_mm: float = 1.2  # rigid-body pseudo-measurements
     gate_mm: float = 8.0  # reject innovations larger than this (+ 4 sigma) while tracking
     velocity_decay_s: float = 0.3
     residual_alpha: float = 0.3  # low-pass of the model residual per measurement
+    three_point_axis: bool = True  # nozzle axis from seg2_tip + both nozzle markers (else the two)
 
 
 class _Track:
@@ -86,6 +96,8 @@ class TipEstimator:
         self.config = config or EstimatorConfig()
         self.markers = tuple(markers)
         self.rejected = 0
+        self.frame_dt_s: float | None = None  # running camera frame interval (s), from the frames' times
+        self._last_meas_t: float | None = None
         self.reset()
 
     def reset(self, state: TipState | dict[str, np.ndarray] | None = None, now_s: float | None = None) -> None:
@@ -105,6 +117,21 @@ class TipEstimator:
                 tr.pxx, tr.pxv, tr.pvv = self.config.meas_sigma_mm**2, 0.0, 100.0
 
     # ---- helpers ------------------------------------------------------------------------
+    def _observe_frame(self, t_meas: float) -> None:
+        last, self._last_meas_t = self._last_meas_t, t_meas
+        if last is None or not (0.0 < t_meas - last <= FRAME_DT_MAX_S):  # first frame, or a gap/occlusion
+            return
+        dt = t_meas - last
+        self.frame_dt_s = dt if self.frame_dt_s is None else self.frame_dt_s + 0.05 * (dt - self.frame_dt_s)
+
+    def accel_sigma_mm_s2(self) -> float:
+        """The process noise in use (mm/s^2): the configured one, else per-frame velocity sigma / frame interval."""
+        c = self.config
+        if c.accel_sigma_mm_s2 is not None:
+            return float(c.accel_sigma_mm_s2)
+        dt = self.frame_dt_s if self.frame_dt_s is not None else FRAME_DT_DEFAULT_S
+        return c.frame_velocity_sigma_mm_s / min(max(dt, FRAME_DT_MIN_S), FRAME_DT_MAX_S)
+
     @staticmethod
     def _finite_points(meas: Measurement | None) -> dict[str, np.ndarray]:
         if meas is None:
@@ -143,9 +170,11 @@ class TipEstimator:
         if not math.isfinite(now_s):
             raise InvalidInputError(f"now_s must be finite, got {now_s!r}")
         c = self.config
-        q = c.accel_sigma_mm_s2**2
         pts = self._finite_points(meas)
         t_meas = float(meas.t_s) if meas is not None and math.isfinite(meas.t_s) else now_s
+        if pts:
+            self._observe_frame(t_meas)
+        q = self.accel_sigma_mm_s2() ** 2
         pseudo = self._pseudo(pts)
         for name, tr in self._tracks.items():
             z, r, real = pts.get(name), c.meas_sigma_mm**2, True
@@ -200,8 +229,8 @@ class TipEstimator:
         vels = np.array([vel.get(m, np.zeros(3)) for m in seg_names])
         direction = None
         if "tip_marker_1" in est and "tip_marker_2" in est:
-            self._last_theta = tip_angle_from_markers_deg(est["tip_marker_1"], est["tip_marker_2"])
-            d = est["tip_marker_2"] - est["tip_marker_1"]
+            d = self._nozzle_axis(est)
+            self._last_theta = tip_angle_from_markers_deg(np.zeros(3), d)
             nd = float(np.linalg.norm(d))
             if nd > 1e-6 and np.all(np.isfinite(d)):
                 direction = d / nd
@@ -217,6 +246,21 @@ class TipEstimator:
             valid=valid,
             tip_direction=direction,
         )
+
+    def _nozzle_axis(self, est: dict[str, np.ndarray]) -> np.ndarray:
+        """The nozzle's direction (unnormalised, toward tip_marker_2): the least-squares line through
+        seg2_tip, tip_marker_1 and tip_marker_2 at their known distances along the straight nozzle.
+        Three points spanning 27 mm fix the axis ~1.7x better than the two nozzle markers 16 mm apart
+        (the slope's variance goes with 1 / sum (s - mean s)^2: 369 vs 128 mm^2)."""
+        m1, m2 = est["tip_marker_1"], est["tip_marker_2"]
+        s2 = est.get("seg2_tip")
+        if s2 is None or not np.all(np.isfinite(s2)) or not self.config.three_point_axis:
+            return np.asarray(m2 - m1, float)
+        o1, o2 = self.geometry.markers.nozzle_offsets_mm
+        s = np.array([0.0, o1, o2])
+        sc = s - s.mean()
+        pts = np.stack([s2, m1, m2])
+        return np.asarray((sc @ (pts - pts.mean(axis=0))) / float(sc @ sc) * (o2 - o1), float)
 
     def markers_mm(self) -> dict[str, np.ndarray]:
         """Last filtered position of every marker (at its own filter time)."""
