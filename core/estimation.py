@@ -49,7 +49,6 @@ class EstimatorConfig:
     gate_mm: float = 8.0  # reject innovations larger than this (+ 4 sigma) while tracking
     velocity_decay_s: float = 0.3
     residual_alpha: float = 0.3  # low-pass of the model residual per measurement
-    three_point_axis: bool = True  # nozzle axis from seg2_tip + both nozzle markers (else the two)
 
 
 class _Track:
@@ -229,8 +228,8 @@ class TipEstimator:
         vels = np.array([vel.get(m, np.zeros(3)) for m in seg_names])
         direction = None
         if "tip_marker_1" in est and "tip_marker_2" in est:
-            d = self._nozzle_axis(est)
-            self._last_theta = tip_angle_from_markers_deg(np.zeros(3), d)
+            self._last_theta = tip_angle_from_markers_deg(est["tip_marker_1"], est["tip_marker_2"])
+            d = est["tip_marker_2"] - est["tip_marker_1"]
             nd = float(np.linalg.norm(d))
             if nd > 1e-6 and np.all(np.isfinite(d)):
                 direction = d / nd
@@ -246,21 +245,6 @@ class TipEstimator:
             valid=valid,
             tip_direction=direction,
         )
-
-    def _nozzle_axis(self, est: dict[str, np.ndarray]) -> np.ndarray:
-        """The nozzle's direction (unnormalised, toward tip_marker_2): the least-squares line through
-        seg2_tip, tip_marker_1 and tip_marker_2 at their known distances along the straight nozzle.
-        Three points spanning 27 mm fix the axis ~1.7x better than the two nozzle markers 16 mm apart
-        (the slope's variance goes with 1 / sum (s - mean s)^2: 369 vs 128 mm^2)."""
-        m1, m2 = est["tip_marker_1"], est["tip_marker_2"]
-        s2 = est.get("seg2_tip")
-        if s2 is None or not np.all(np.isfinite(s2)) or not self.config.three_point_axis:
-            return np.asarray(m2 - m1, float)
-        o1, o2 = self.geometry.markers.nozzle_offsets_mm
-        s = np.array([0.0, o1, o2])
-        sc = s - s.mean()
-        pts = np.stack([s2, m1, m2])
-        return np.asarray((sc @ (pts - pts.mean(axis=0))) / float(sc @ sc) * (o2 - o1), float)
 
     def markers_mm(self) -> dict[str, np.ndarray]:
         """Last filtered position of every marker (at its own filter time)."""

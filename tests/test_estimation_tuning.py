@@ -1,6 +1,4 @@
-"""Estimator tuning: the nozzle axis through three collinear points; process noise from the frame rate."""
-
-import math
+"""Estimator tuning: the process noise follows the measured camera frame rate."""
 
 import numpy as np
 import pytest
@@ -19,39 +17,6 @@ def _nozzle(tip, direction):
 
 def _theta_of(est, pts):
     return est.update(Measurement(t_s=0.0, points_mm=pts), 0.0).tip_angle_deg
-
-
-def test_exact_on_a_noiseless_tilted_nozzle():
-    tilt = math.radians(3.0)
-    pts = _nozzle([5.0, -3.0, 150.0], [math.sin(tilt), 0.0, math.cos(tilt)])
-    assert _theta_of(TipEstimator(G), pts) == pytest.approx(3.0, abs=1e-9)
-
-
-def test_three_points_cut_the_tilt_noise_of_two_by_about_forty_percent():
-    """Independent 0.1 mm marker errors: the 3-point axis's tilt error is ~0.6x the 2-point one's
-    (slope variance ~ 1 / sum (s - mean s)^2: 369 vs 128 mm^2)."""
-    rng = np.random.default_rng(3)
-    base = _nozzle([0.0, 0.0, 150.0], [0.0, 0.0, 1.0])
-    errs = {True: [], False: []}
-    for _ in range(400):
-        noisy = {k: v + rng.normal(0.0, 0.1, 3) for k, v in base.items()}
-        for three in (True, False):
-            est = TipEstimator(G, config=EstimatorConfig(three_point_axis=three))
-            errs[three].append(_theta_of(est, noisy))
-    rms3, rms2 = (float(np.sqrt(np.mean(np.square(errs[k])))) for k in (True, False))
-    assert rms3 < 0.7 * rms2, (rms3, rms2)
-    assert rms3 > 0.45 * rms2  # the theory says ~0.59: not a degenerate axis
-
-
-def test_without_seg2_tip_the_axis_falls_back_to_the_two_nozzle_markers():
-    pts = _nozzle([0.0, 0.0, 150.0], [0.0, 0.0, 1.0])
-    est = TipEstimator(G, markers=("seg1_tip", "tip_marker_1", "tip_marker_2"))
-    tilted = dict(pts, tip_marker_2=pts["tip_marker_2"] + np.array([0.16, 0.0, 0.0]))
-    del tilted["seg2_tip"]
-    # only the two nozzle markers: 0.16 mm over 16 mm
-    assert est.update(Measurement(t_s=0.0, points_mm=tilted), 0.0).tip_angle_deg == pytest.approx(
-        math.degrees(math.atan2(0.16, 16.0)), abs=1e-6
-    )
 
 
 @pytest.mark.parametrize("fps", [20.0, 60.0, 90.0])
