@@ -228,11 +228,9 @@ class TipEstimator:
         vels = np.array([vel.get(m, np.zeros(3)) for m in seg_names])
         direction = None
         if "tip_marker_1" in est and "tip_marker_2" in est:
-            self._last_theta = tip_angle_from_markers_deg(est["tip_marker_1"], est["tip_marker_2"])
-            d = est["tip_marker_2"] - est["tip_marker_1"]
-            nd = float(np.linalg.norm(d))
-            if nd > 1e-6 and np.all(np.isfinite(d)):
-                direction = d / nd
+            direction = self._nozzle_direction(est)
+            if direction is not None:  # Θ of the fitted nozzle axis: the markers' Θ with less noise
+                self._last_theta = tip_angle_from_markers_deg(np.zeros(3), direction)
         valid = all(self._tracks[m].p is not None for m in self.markers) and bool(np.all(np.isfinite(tips)))
         if not valid:
             tips = np.nan_to_num(tips, nan=0.0)
@@ -245,6 +243,20 @@ class TipEstimator:
             valid=valid,
             tip_direction=direction,
         )
+
+    def _nozzle_direction(self, est: dict[str, np.ndarray]) -> np.ndarray | None:
+        """Unit nozzle axis: least-squares line through seg2_tip, tip_marker_1 and tip_marker_2 at
+        their known offsets 0, o1, o2 along it (the rigid nozzle of bridging rule 1). The lever of
+        the three (their offsets' spread) is 1.7x that of the two blue markers alone, so the
+        direction's noise is ~0.6x; without seg2_tip it is the two-marker direction."""
+        o1, o2 = self.geometry.markers.nozzle_offsets_mm
+        names = ("seg2_tip", "tip_marker_1", "tip_marker_2") if "seg2_tip" in est else ("tip_marker_1", "tip_marker_2")
+        offs = np.array([{"seg2_tip": 0.0, "tip_marker_1": o1, "tip_marker_2": o2}[m] for m in names])
+        pts = np.array([est[m] for m in names])
+        w = offs - offs.mean()
+        d = w @ (pts - pts.mean(axis=0))  # the slope of the fit (times sum w^2)
+        nd = float(np.linalg.norm(d))
+        return d / nd if nd > 1e-6 and np.all(np.isfinite(d)) else None
 
     def markers_mm(self) -> dict[str, np.ndarray]:
         """Last filtered position of every marker (at its own filter time)."""

@@ -79,7 +79,7 @@ class TipState:
     tip_angle_deg: float  # Θ: angle between tip direction and +z
     marker_age_s: dict[str, float]  # time since each marker was last measured
     valid: bool  # False until every marker has been seen once
-    tip_direction: np.ndarray | None = None  # (3,) unit vector tip_marker_1 -> tip_marker_2 (Θ's direction)
+    tip_direction: np.ndarray | None = None  # (3,) unit nozzle axis toward the tip markers (line fit of the three)
 
     @property
     def tip_mm(self) -> np.ndarray:

@@ -38,3 +38,18 @@ def test_code_key_changes_with_the_source_it_covers(tmp_path, monkeypatch):
     law.write_text("K = 0.2\n")
     assert bt._code_key("core/control") != k1
     assert bt._code_key("core/control", extra="fit") != bt._code_key("core/control")
+
+
+def test_preload_cache_follows_the_estimator(tmp_path, monkeypatch):
+    """The selection runs the whole closed loop: a changed estimator (its tangent feeds the law and
+    the selection's score) re-selects (a stale 0.1 mm entry cost cosserat star@11.25 0.3 mm)."""
+    pkg = tmp_path / "pkg"
+    for d in ("core/control", "server/control", "server/commands"):
+        (pkg / d).mkdir(parents=True)
+    est = pkg / "core" / "estimation.py"
+    est.write_text("A = 1\n")
+    monkeypatch.setattr(bt, "__file__", str(pkg / "server" / "commands" / "bench_tracking.py"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    p = bt._preload_path("paper", _fit())
+    est.write_text("A = 2\n")
+    assert bt._preload_path("paper", _fit()) != p

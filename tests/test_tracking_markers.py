@@ -140,6 +140,33 @@ def test_estimator_ages_gating_and_nan():
     assert np.linalg.norm(s.seg_tips_mm[0] - [0, 0, 100.0]) < 1.0 and est.rejected >= 1
 
 
+def test_estimator_direction_is_the_nozzle_line_fit():
+    """tip_direction: the line through seg2_tip and both blue markers (offsets 0, o1, o2): exact on a
+    straight nozzle, 0.6x the two-marker direction's noise, the two markers' own without seg2_tip."""
+    o1, o2 = G.markers.nozzle_offsets_mm
+    axis = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    tip = np.array([5.0, -3.0, 150.0])
+    truth = {"seg1_tip": np.array([0, 0, 100.0]), "seg2_tip": tip}
+    truth |= {"tip_marker_1": tip + o1 * axis, "tip_marker_2": tip + o2 * axis}
+    s = TipEstimator(G).update(Measurement(t_s=0.0, points_mm=truth), 0.0)
+    assert np.allclose(s.tip_direction, axis, atol=1e-12)
+    assert s.tip_angle_deg == pytest.approx(np.degrees(np.arctan2(np.hypot(axis[0], axis[1]), axis[2])), abs=1e-9)
+    rng = np.random.default_rng(4)
+    err_fit, err_two = [], []
+    for _ in range(400):
+        noisy = {k: v + rng.normal(0.0, 0.5, 3) for k, v in truth.items()}
+        d = TipEstimator(G).update(Measurement(t_s=0.0, points_mm=noisy), 0.0).tip_direction
+        two = noisy["tip_marker_2"] - noisy["tip_marker_1"]
+        err_fit.append(np.linalg.norm(d - axis))
+        err_two.append(np.linalg.norm(two / np.linalg.norm(two) - axis))
+    ratio = np.sqrt(np.mean(np.square(err_fit)) / np.mean(np.square(err_two)))
+    assert 0.5 < ratio < 0.7  # sqrt(lever^2 of 2 markers / spread^2 of 3) = 0.59 for (0, 11, 27)
+    noisy = {k: v + rng.normal(0.0, 0.5, 3) for k, v in truth.items() if k != "seg2_tip"}
+    d = TipEstimator(G).update(Measurement(t_s=0.0, points_mm=noisy), 0.0).tip_direction
+    two = noisy["tip_marker_2"] - noisy["tip_marker_1"]  # seg2_tip unseen: only its pseudo-measurement
+    assert np.allclose(d, two / np.linalg.norm(two), atol=1e-9)
+
+
 def test_tracker_never_returns_non_finite_points():
     """Bad intrinsics (an unconfigured stream) or NaN depth give no measurement, never a NaN point."""
     import dataclasses

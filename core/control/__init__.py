@@ -11,9 +11,10 @@ law="paper": e_psi from the measured segment tips through (5) per segment (the s
 law="improved" (default): task-space resolved rate with integral action on y = (tip xyz, tip
   tangent xy), the tangent taken from the measured configuration (length-independent through (5)),
   J = dy/d(u, h) of the model at the current command (5x5, damped inverse). The tangent fuses the
-  configuration's (precise, biased) with the blue markers' (unbiased, noisy). Feed-forward: the
-  reference one tick ahead, an online RLS model of the static plant map (radius, coupling, sag:
-  linear in u) inverted, and the nominal viscoelastic lag inverted (deadbeat on the model state).
+  configuration's (precise, biased) with the nozzle markers' (unbiased, noisy: the estimator's line
+  fit through seg2_tip and the two blue markers). Feed-forward: the reference one tick ahead, an
+  online RLS model of the static plant map (radius, coupling, sag: linear in u) inverted, and the
+  nominal viscoelastic lag inverted (deadbeat on the model state).
   Cable goals: a feed-forward inverse of the cables' friction play and pretension slack, driven by
   the reference previewed by the lag (noise-free; the feedback cannot make it chatter).
   It corrects what the paper's law cannot: segment-length mismatch, base offset, lag, cable play.

@@ -244,8 +244,9 @@ class TipController:
         )
 
     def _fuse_tangent(self, state: TipState, t_cfg: np.ndarray, dt_s: float) -> None:
-        """The configuration's tangent is precise but biased (base offset, body not PCC); the blue
-        markers' is unbiased but noisy: complementary filter, bias low-passed over tangent_bias_tau_s."""
+        """The configuration's tangent is precise but biased (base offset, body not PCC); the nozzle
+        markers' (state.tip_direction) is unbiased but noisy: complementary filter, bias low-passed
+        over tangent_bias_tau_s."""
         d = state.tip_direction
         ages = [state.marker_age_s.get(m, math.inf) for m in ("tip_marker_1", "tip_marker_2")]
         if d is None or max(ages) > self.config.max_age_hold_s or not np.isfinite(d).all():

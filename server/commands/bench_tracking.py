@@ -103,11 +103,11 @@ def _code_key(*parts: str, extra: str = "") -> str:
 
 def _preload_path(plant: str, cal: Any) -> Path:
     """Where the preload chosen for ``cal`` (its fit, preload not yet chosen) is cached: keyed on the
-    fit and on the law that the selection runs (a new fit or law re-selects)."""
+    fit and on the law and estimator that the selection runs (a new fit, law or estimator re-selects)."""
     import json
 
     fit = json.dumps(replace(cal, cable_preload_mm=0.0).to_dict(), sort_keys=True)
-    key = _code_key("core/control", "core/identification.py", "server/control", extra=fit)
+    key = _code_key("core/control", "core/estimation.py", "core/identification.py", "server/control", extra=fit)
     return _cache_dir() / f"preload-{plant.replace(':', '-')}-{key}.json"
 
 
