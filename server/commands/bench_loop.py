@@ -376,6 +376,8 @@ async def _bench_rate(
                     **_split_by_window(lat_ms, lat_at, (suction or {}).get("window_wall_s")),
                 },
                 "server_telemetry": st1_full.get("telemetry"),
+                # how late the API process's event loop ran (a stall >= 25 ms costs 30 Hz viewers a slot)
+                "api_event_loop": (st1_full.get("telemetry") or {}).get("event_loop"),
                 "status_requests": {"n": len(status_ms), "p50_ms": _pct(status_ms, 50), "p99_ms": _pct(status_ms, 99)},
                 "runs_started": runs[0],
                 "runs_refused": refused,
