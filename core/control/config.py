@@ -26,7 +26,10 @@ class ControllerConfig:
     lambda_: float = 0.5
     kp: float | tuple[float, ...] = 0.1  # paper law, per tick at reference_rate_hz (per-axis allowed: 4 values)
     kz: float = 0.1  # paper law slide loop, per tick
-    k_task: float = 0.35  # improved law, per tick (the cable inverse below leaves less for feedback)
+    # improved law, per tick. The identified feed-forward carries the motion, so on every plant the
+    # slow rows' error was mostly camera noise fed back (cosserat square without noise: 0.14 mm, with
+    # 0.47); 0.25 instead of 0.35 passes less of it and loses nothing on the fast star (issue 13)
+    k_task: float = 0.25
     reference_rate_hz: float = 20.0
     lead_s: float | None = None  # feed-forward lead along ref_vel; None: 0 (paper), one tick (improved)
     lag_inversion: bool | None = None  # invert the nominal body lag (deadbeat on the model); None: improved only
