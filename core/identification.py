@@ -381,6 +381,11 @@ def controller_setup(
 # by closed-loop runs of a short fast motion with corners, scored on what the camera measures
 PRELOAD_CANDIDATES_MM: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3)
 PRELOAD_MIN_GAIN = 0.1  # a preload must beat none by 10 % of the score (no preload on noise)
+# too little preload is a cliff (slack: cosserat scores 5.7 at 0, 2.5 at 0.1 mm), too much a slope
+# (+5 % at 0.3). On cosserat 0.1 beat 0.2 by 0.2 % and 1.4 % (two estimator/gain versions) and
+# lost by 4.7 % on a third, and 0.1 fails the wider star (1.25 mm vs 0.93 at 0.2 and 0.3): within
+# this of the best score the largest preload wins
+PRELOAD_TIE = 0.03
 
 
 def preload_tuning_motion(geometry: RobotGeometry, rate_hz: float = 20.0, speed_mm_s: float = 45.0) -> Trajectory:
@@ -404,11 +409,13 @@ def select_cable_preload(
     score: Callable[[float], float],
     candidates: Sequence[float] = PRELOAD_CANDIDATES_MM,
     min_gain: float = PRELOAD_MIN_GAIN,
+    tie: float = PRELOAD_TIE,
 ) -> tuple[float, dict[float, float]]:
     """The preload (mm per spanned segment) of least ``score`` (a closed-loop run's camera error,
-    e.g. RMS |p| mm + RMS Theta deg); 0 unless it beats 0 by ``min_gain`` (relative). Returns the
-    choice and every candidate's score. On the rig and on the simulator the same function runs;
-    ``score`` drives the console's closed loop with the calibration under test."""
+    e.g. RMS |p| mm + RMS Theta deg); 0 unless it beats 0 by ``min_gain`` (relative), else the
+    largest candidate within ``tie`` (relative) of the least. Returns the choice and every
+    candidate's score. On the rig and on the simulator the same function runs; ``score`` drives
+    the console's closed loop with the calibration under test."""
     scores = {float(c): float(score(float(c))) for c in candidates}
     if not scores:
         raise InvalidInputError("select_cable_preload needs at least one candidate")
@@ -416,4 +423,6 @@ def select_cable_preload(
     base = scores.get(0.0)
     if base is not None and best != 0.0 and not scores[best] < (1.0 - min_gain) * base:
         best = 0.0
+    if best != 0.0:
+        best = max(c for c in scores if c != 0.0 and scores[c] <= (1.0 + tie) * scores[best])
     return best, scores

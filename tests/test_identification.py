@@ -13,6 +13,7 @@ from vertip.core.identification import (
     controller_setup,
     fit_dynamics,
     identification_motion,
+    select_cable_preload,
     simulate_markers,
 )
 from vertip.core.plants.random_family import random_params
@@ -148,3 +149,19 @@ def test_identification_absorbs_a_camera_offset():
     for name in ("radius_scale", "gravity_rad", "lag_s", "hysteresis_mm"):
         assert abs(getattr(cal, name) - getattr(truth, name)) < BOUNDS[name], (name, getattr(cal, name))
     assert cal.residual_rms_mm < 0.7
+
+
+def test_preload_selection_prefers_more_preload_within_the_tie():
+    """0 unless a preload beats it by min_gain; then the largest within ``tie`` of the best (slack
+    is a cliff, excess preload a slope): cosserat's scores at k_task 0.25 chose 0.1, its star failed."""
+    cosserat = {0.0: 5.68, 0.1: 2.522, 0.2: 2.557, 0.3: 2.643}
+    assert select_cable_preload(cosserat.__getitem__) == (0.2, cosserat)
+    assert select_cable_preload(cosserat.__getitem__, tie=0.0)[0] == 0.1
+    assert select_cable_preload(cosserat.__getitem__, tie=0.05)[0] == 0.3
+    flat = {0.0: 2.20, 0.1: 2.24, 0.2: 2.26, 0.3: 2.47}  # nothing beats none by 10 %: none, ties or not
+    assert select_cable_preload(flat.__getitem__)[0] == 0.0
+    small = {0.0: 2.51, 0.1: 2.44, 0.2: 2.58}
+    assert select_cable_preload(small.__getitem__, candidates=tuple(small))[0] == 0.0
+    assert select_cable_preload({0.1: 1.0, 0.2: 1.02}.__getitem__, candidates=(0.1, 0.2))[0] == 0.2
+    with pytest.raises(InvalidInputError):
+        select_cable_preload(cosserat.__getitem__, candidates=())
