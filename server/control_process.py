@@ -9,7 +9,7 @@ Protocol over one duplex pipe (pickled tuples):
   API -> child  ("req", id, request, payload, arrival, holder_id, silent_s) | ("lease", holder_id, silent_s) |
                 ("call", id, name, *args) | ("input", BloodInput) | ("stop",)
 A call runs a named function off the control thread (``capture_endoscope``; on the simulator
-``field_info`` and ``field_reset(scene)``, the surgical field that lives here); an input is a
+``field_info``, ``field_reset(scene)`` and ``field_tissue``, the surgical field that lives here); an input is a
 typed, timestamped measurement for the step (server/control/inputs.py), no reply.
 A request carries the lease as it was when the API process received it (a run started right after
 acquiring the lease is not paused by the 10 Hz mirror being a beat behind) and its arrival number.
@@ -218,7 +218,7 @@ def child_main(config: ServerConfig, conn: Connection, beat: Any = None) -> None
     pace.start()
     calls: dict[str, Callable[..., Any]] = {"capture_endoscope": loop.capture_endoscope}
     if sim_field is not None:
-        calls.update(field_info=sim_field.truth, field_reset=sim_field.reset)
+        calls.update(field_info=sim_field.truth, field_reset=sim_field.reset, field_tissue=sim_field.tissue_map)
     while True:
         try:
             msg = conn.recv()

@@ -74,6 +74,13 @@ class SimField:
             ],
         }
 
+    def tissue_map(self) -> dict[str, Any]:
+        """The empty site's tissue elevation grid (mm above the work plane, RCM x/y cells): what a
+        scan of the site before the bleeding would give; runs keep the tip above it. Static per scene."""
+        with self.lock:
+            f = self.field
+        return {"floor_mm": f.floor_mm.copy(), "origin_mm": tuple(f.origin_mm), "cell_mm": f.cell_mm}
+
     # ---- drawing (endoscope thread) --------------------------------------------------------
     def _overlay(self, rgb: np.ndarray, tip_mm: np.ndarray, now: float) -> None:
         with self.lock:

@@ -94,13 +94,40 @@ def needs_replan(plan_d: dict[str, Any], body: Any) -> dict[str, float]:
     return changes
 
 
-def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any, client_id: str) -> RunSpec:
+def make_suction_spec(
+    geometry: RobotGeometry,
+    plan_d: dict[str, Any],
+    body: Any,
+    client_id: str,
+    tissue_map: dict[str, Any] | None = None,
+) -> RunSpec:
     """The plan's own timed path: level-following z per point (each pool with its own clock and
-    area, lift-travel-dip between pools) and the pump off on transit hops (piece == -1)."""
+    area, lift-travel-dip between pools) and the pump off on transit hops (piece == -1).
+
+    The plan's schedule assumes flat tissue at the work plane. With a ``tissue_map`` (the site's
+    tissue elevation grid: ``floor_mm``, ``origin_mm``, ``cell_mm``; the simulator's field has
+    one, hardware none) no point is commanded closer than the floor margin to the highest tissue
+    under the opening: the schedule alone would push the tip into tissue wherever it rises above
+    the work plane."""
+    from vertip.core.suction.field import highest_tissue_mm
+    from vertip.core.suction.level import DEFAULT_FLOOR_MARGIN_MM
+
     plan = plan_d["_plan"]
     path = np.asarray(plan.robot_path_mm(), float).copy()  # CalibrationRequiredError (422) when uncalibrated
     t = np.asarray(plan.path_t_s, float)
     path[:, 2] = np.asarray(plan.tip_z_setpoint_mm, float)
+    raised = 0
+    if tissue_map is not None:
+        top = highest_tissue_mm(
+            tissue_map["floor_mm"],
+            tissue_map["origin_mm"],
+            float(tissue_map["cell_mm"]),
+            path[:, :2],
+            geometry.suction_channel_mm,
+        )
+        limit = geometry.work_plane_z_mm - top - DEFAULT_FLOOR_MARGIN_MM  # +z toward the tissue
+        raised = int(np.sum(path[:, 2] > limit + 1e-9))
+        path[:, 2] = np.minimum(path[:, 2], limit)
     sucking = np.asarray(plan.piece) >= 0
     keep = np.concatenate([[True], np.diff(t) > 1e-6])
     path, t, sucking = path[keep], t[keep] - t[0], sucking[keep]
@@ -135,5 +162,6 @@ def make_suction_spec(geometry: RobotGeometry, plan_d: dict[str, Any], body: Any
             "flow_ml_min": float(req.flow_ml_min),
             "depth_mm": float(req.depth_mm),
             "stop_when_cleared": getattr(body, "stop_when_cleared", None),
+            "raised_over_tissue_points": raised,  # points lifted to the tissue map's floor margin
         },
     )

@@ -165,3 +165,37 @@ def test_big_image_goes_to_the_planner_process_through_shared_memory(tmp_path):
 
     name = asyncio.run(main())
     assert not os.path.exists(f"/dev/shm/{name}")  # unlinked when the console stopped
+
+
+def test_a_run_on_the_simulated_field_never_sends_the_tip_into_its_tissue():
+    """The plan's level-following schedule assumes flat tissue at the work plane; the simulated
+    field's container rises above it (floor 0 is its deepest point). With the field's tissue map
+    (SimField.tissue_map, the scan of the empty site) the run's points stay a floor margin above the
+    highest tissue under the opening; without one the schedule is used as planned (hardware)."""
+    from vertip.core.config import DEFAULT_GEOMETRY as G
+    from vertip.core.suction import PlaneHomography
+    from vertip.core.suction.field import highest_tissue_mm
+    from vertip.core.suction.field_scenes import FieldRenderer, make_field_scene
+    from vertip.server.models import PlanRequest, SuctionStartRequest
+    from vertip.server.suction_adapter import make_plan, make_suction_spec
+
+    s = 0.25
+    hom = PlaneHomography(np.array([[s, 0, -319.5 * s], [0, s, -239.5 * s], [0, 0, 1.0]]))
+    f = make_field_scene("pool")
+    rgb = FieldRenderer(f, hom).render(f.depth_mm, None)
+    ((u, v),) = hom.to_image(np.array([[22.0, 12.0]]))
+    plan_d = make_plan(G, {"rgb": rgb, "calibration": hom}, PlanRequest(image_id="i", seed_px=[float(u), float(v)]))
+    body = SuctionStartRequest(plan_id="s")
+    tissue = {"floor_mm": f.floor_mm, "origin_mm": f.origin_mm, "cell_mm": f.cell_mm}
+
+    def clearance(spec):
+        top = highest_tissue_mm(f.floor_mm, f.origin_mm, f.cell_mm, spec.points_mm[:, :2], G.suction_channel_mm)
+        return (G.work_plane_z_mm - top) - spec.points_mm[:, 2]  # > 0: above the tissue
+
+    flat = make_suction_spec(G, plan_d, body, "c")
+    assert (clearance(flat) <= 0).mean() > 0.5  # as planned: mostly inside the tissue (measured 95 %)
+    safe = make_suction_spec(G, plan_d, body, "c", tissue_map=tissue)
+    assert clearance(safe).min() >= 0.5 - 1e-9
+    assert safe.meta["raised_over_tissue_points"] > 0 and flat.meta["raised_over_tissue_points"] == 0
+    keep = clearance(flat) > 0.5  # where the schedule was clear of the tissue it is unchanged
+    assert np.allclose(safe.points_mm[keep], flat.points_mm[keep])

@@ -12,7 +12,9 @@ Each step:
   surface-elevation difference over the cell size (a thin-film law), nothing flows out of a
   film thinner than ``film_mm`` (surface tension strands it); no flux leaves the grid;
 - the nozzle draws the pump's flow when its opening is under the local surface (or within the
-  meniscus above it), from the liquid within ``draw_mm`` weighted by depth.
+  meniscus above it), from the liquid around weighted by depth: within ``draw_mm`` immersed,
+  within the opening's diameter of its centre when only touching (skimming). An opening at or
+  below the highest tissue under it is sealed and draws nothing (scraping does not clear).
 Volumes are conserved exactly: initial + inflow = held + removed.
 """
 
@@ -255,8 +257,12 @@ def step_field(
             surf = field.floor_mm[wet] + depth[wet]
             immersion = float(tip[2] - (work_plane_z_mm - float(surf.mean())))
             touch = float(tip[2] - (work_plane_z_mm - float(surf.max())))
-        if pump_on and touch > -p.meniscus_mm:
-            w = np.exp(-0.5 * d2 / p.draw_mm**2) * depth
+        # an opening at or under the tissue is sealed by it: it draws tissue, not blood
+        if pump_on and touch > -p.meniscus_mm and clearance > 0.0:
+            # immersed, the pool around flows to the opening; only its meniscus touching (the opening
+            # above the surface), it skims the liquid within its own diameter (with air), no further
+            near = np.exp(-0.5 * d2 / p.draw_mm**2) if immersion > 0 else (d2 <= footprint_mm**2).astype(float)
+            w = near * depth
             total = float(w.sum())
             take = min(flow_mm3_s(flow_ml_min) * dt_s, float(depth[w > 1e-12 * max(total, 1e-30)].sum()) * a)
             if total > 0 and take > 0:
@@ -272,3 +278,28 @@ def step_field(
         last_immersion_mm=immersion,
         last_clearance_mm=clearance,
     )
+
+
+def highest_tissue_mm(
+    floor_mm: np.ndarray, origin_mm: tuple[float, float], cell_mm: float, xy_mm: np.ndarray, footprint_mm: float
+) -> np.ndarray:
+    """The highest tissue elevation (mm above the work plane) under an opening of ``footprint_mm``
+    centred at each plane point of ``xy_mm`` (N, 2), the cells as ``step_field`` counts them (the
+    nearest cell when none is within the footprint; points off the grid see its edge)."""
+    floor = np.asarray(floor_mm, float)
+    xy = np.asarray(xy_mm, float).reshape(-1, 2)
+    r, c = floor.shape
+    half = 0.5 * footprint_mm
+    n = int(math.ceil(half / cell_mm)) + 1
+    out = np.empty(len(xy))
+    for k, (x, y) in enumerate(xy):
+        jc = int(np.clip(math.floor((x - origin_mm[0]) / cell_mm), 0, c - 1))
+        ic = int(np.clip(math.floor((y - origin_mm[1]) / cell_mm), 0, r - 1))
+        i0, i1, j0, j1 = max(0, ic - n), min(r, ic + n + 1), max(0, jc - n), min(c, jc + n + 1)
+        xs = origin_mm[0] + (np.arange(j0, j1) + 0.5) * cell_mm
+        ys = origin_mm[1] + (np.arange(i0, i1) + 0.5) * cell_mm
+        d2 = (xs[None, :] - x) ** 2 + (ys[:, None] - y) ** 2
+        m = d2 <= half * half
+        win = floor[i0:i1, j0:j1]
+        out[k] = float(win[m].max()) if m.any() else float(win.flat[int(np.argmin(d2))])
+    return out

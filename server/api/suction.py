@@ -390,7 +390,8 @@ async def start(request: Request, body: SuctionStartRequest, c: AppContext = Dep
         new = await plan_image(c, im, req)
         new["plan_id"], new["image_id"] = plan_d["plan_id"], plan_d["image_id"]
         s.plans[plan_d["plan_id"]] = plan_d = new
-    spec = make_suction_spec(c.config.geometry, plan_d, body, client_id)
+    tissue = await _in_executor(c, suction_field.tissue_map_of, c)  # blocking (a pipe call on `serve`)
+    spec = make_suction_spec(c.config.geometry, plan_d, body, client_id, tissue_map=tissue)
     snap = await c.loop.request(Req.RUN, spec)
     rig = getattr(c.loop, "rig", None)
     has_endoscope = rig is not None and (

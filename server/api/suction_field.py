@@ -44,6 +44,19 @@ class RemoteField:
         """Reload the simulated field with ``scene``; returns its new ground truth."""
         return self.loop.call("field_reset", scene, timeout_s=self.timeout_s)
 
+    def tissue_map(self) -> dict[str, Any]:
+        """The simulated site's tissue elevation grid (floor_mm, origin_mm, cell_mm), from the control process."""
+        return self.loop.call("field_tissue", timeout_s=self.timeout_s)
+
+
+def tissue_map_of(c: AppContext) -> Any:
+    """The field's tissue map when this rig has a simulated field, else None (hardware: no scan of the site)."""
+    try:
+        f = field_of(c)
+    except NotFound:
+        return None
+    return f.tissue_map()
+
 
 def field_of(c: AppContext) -> Any:
     """The field (local or remote), or 404 on a rig without one."""
