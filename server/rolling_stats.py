@@ -49,8 +49,8 @@ class CachedPercentiles:
         self._at = now
         self.recomputed += 1
         a = np.asarray(list(self.values), float)  # list() of a deque another thread appends to is atomic
-        if a.size == 0:
-            self._cache = {q: None for q in self.qs}
+        if a.size == 0:  # not cached: the first values must show at once (and an empty copy costs nothing)
+            self._cache, self._at = {q: None for q in self.qs}, None
             return
         vals = np.percentile(a, self.qs)
         self._cache = {

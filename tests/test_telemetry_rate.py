@@ -133,6 +133,9 @@ def test_status_percentiles_are_recomputed_at_most_every_max_age():
     window = collections.deque(maxlen=4000)
     pct = CachedPercentiles(window, max_age_s=0.25, clock=lambda: t[0])
     assert pct.get(99.0) is None  # empty window
+    window.append(7.0)
+    assert pct.get(50.0) == 7.0  # an empty answer is not cached: the first value shows at once
+    window.clear()
     window.extend(range(1, 101))  # 1..100
     t[0] = 0.3
     assert pct.get(50.0) == 50.5 and pct.get(99.0) == 99.01
