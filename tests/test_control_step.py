@@ -53,13 +53,40 @@ def test_a_jog_ends_for_good_when_a_run_starts(tmp_path):
     s.request(R.RUN, s.run_spec(duration_s=4.0)).result(0)
     assert s.loop.jog is None and s.loop.motion is None
     s.until(lambda: s.loop.state == State.READY)
+    s.until(lambda: s.loop.motion is None)  # the run's own settle onto its last point (1 s)
     q_end = s.cables_sent().copy()
-    s.tick(30)  # the body settles onto the run's last command
+    s.tick(10)
     tip_settled = s.rig.ground_truth()["tip_mm"]
     s.tick(60)  # 3 s more: nothing may move on its own (the old jog resumed here at 120 mm/s)
     assert s.loop.motion is None
     assert np.max(np.abs(s.cables_sent() - q_end)) < 1e-9
     assert np.linalg.norm(s.rig.ground_truth()["tip_mm"] - tip_settled) < 0.3
+
+
+@pytest.mark.parametrize("how", ["completed", "aborted", "paused"])
+def test_the_tip_comes_to_rest_where_a_fast_run_ends_or_is_stopped_not_where_its_last_command_led(tmp_path, how):
+    """A 6 s oval (37 mm/s, the paper's fastest star speed) on the lagging `paper` body: the run's
+    commands lead the reference by the lag (0.11 s) and a tick. Held as they were, the tip coasted
+    on 6.2 mm after the end and 6.6 mm after an abort or pause; now the loop settles on the
+    reference it had reached, needs no heartbeat for it, and then holds still."""
+    s = StepRig(tmp_path, scenario="paper")
+    s.to_ready()
+    s.request(R.RUN, s.run_spec(duration_s=6.0)).result(0)
+    if how == "completed":
+        s.until(lambda: s.loop.state == State.READY)
+        point = np.asarray(s.records[-1].desired_tip_mm, float)
+    else:
+        s.until(lambda: s.loop.run is not None and s.loop.run.progress > 0.5)
+        point = np.asarray(s.rig.ground_truth()["tip_mm"], float).copy()
+        s.request(R.ABORT if how == "aborted" else R.PAUSE, {"reason": "test"} if how == "aborted" else None).result(0)
+        assert s.state == ("READY" if how == "aborted" else "PAUSED")
+    s.tick(40, beat=False)  # the operator has gone silent too: a stop needs no heartbeat
+    assert s.loop.motion is None
+    rest = np.asarray(s.rig.ground_truth()["tip_mm"], float)
+    assert np.linalg.norm(rest - point) < 2.0, (rest, point)  # measured 1.15 / 0.20 / 0.20 mm
+    q = s.cables_sent().copy()
+    s.tick(20, beat=False)
+    assert np.max(np.abs(s.cables_sent() - q)) < 1e-9  # then held still
 
 
 def test_dead_man_pauses_a_run_and_stops_a_jog_whoever_started_them(tmp_path):
@@ -82,6 +109,7 @@ def test_dead_man_pauses_a_run_and_stops_a_jog_whoever_started_them(tmp_path):
     for _ in range(30):
         s.tick(beat=False)
     assert s.loop.jog is None and any(e.kind == "deadman" for r in s.records[-30:] for e in r.events)
+    s.until(lambda: s.loop.motion is None, beat=False)  # the stop's settle (1 s, no heartbeat needed)
     q = s.cables_sent().copy()
     s.tick(20)  # heartbeats back: the jog does not come back
     assert s.loop.jog is None and np.max(np.abs(s.cables_sent() - q)) < 1e-9

@@ -7,7 +7,7 @@ tick took and turns what is wrong into a FAULT, a pause or a stopped motion, nev
 
 from __future__ import annotations
 
-from vertip.server.control.motion import Homing
+from vertip.server.control.motion import Homing, Jog, Settle
 from vertip.server.control.recovery import Recovery
 from vertip.server.control.step_state import StepState
 from vertip.server.states import Request as R, State
@@ -80,12 +80,19 @@ class HealthMixin(StepState):
             if silent > bound:
                 self._pause(f"operator silent for {silent:.1f} s (> {bound} s): heartbeat lost")
                 self.sup.transition(R.PAUSE)
+                self._settle_at(self.stop_point())
+                return
         m = self.motion
+        if isinstance(m, Settle):
+            return  # a stop: it needs no heartbeat
         if m is not None and self._owner_silent_s(m.owner) > bound:
             why = f"operator silent (> {bound} s): {m.kind} stopped"
             if isinstance(m, Homing) and self.state == State.HOMING:
                 self._safe_call("slide", self.rig.slide.feed_hold)
                 self.sup.transition(R.ABORT)
             self.motion = None
-            self._hold_here()
+            if isinstance(m, Jog):
+                self._settle_at(self.stop_point())
+            else:
+                self._hold_here()
             self._event("warning", "deadman", why)

@@ -37,6 +37,23 @@ class Jog:
 
 
 @dataclass
+class Settle:
+    """Come to rest at ``point_mm`` (RCM, mm): the closed loop on a still reference for ``ticks_left``
+    ticks. A run's last command, and any command during one, leads the reference by the body lag
+    and a tick (the lag-inverting feed-forward); held as it is, the tip coasts on to it after a run
+    ends, an abort or a pause (6.2-6.6 mm after a 6 s oval, 1.2 mm after a 20 s one). A stop, not a
+    motion: it needs no heartbeat and ends by itself."""
+
+    point_mm: np.ndarray
+    ticks_left: int
+    owner: str | None = None
+    kind: str = "settle"
+
+
+SETTLE_S = 1.0  # the deadbeat feed-forward is at rest after a few ticks; the rest is margin
+
+
+@dataclass
 class Homing:
     """A homing cycle started at ``started_s`` (loop clock, s); ``owner`` keeps it alive (dead-man)."""
 

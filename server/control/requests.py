@@ -12,7 +12,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from vertip.server.control.motion import Homing, Jog
+from vertip.server.control.motion import Homing, Jog, Settle
 from vertip.server.control.step_state import StepState
 from vertip.server.control.supervisor import Pending
 from vertip.server.errors import StateConflict
@@ -66,6 +66,7 @@ class RequestsMixin(StepState):
             self._start_run(p.payload, now, p.owner)
         elif req == R.PAUSE:
             self._pause("operator")
+            self._settle_at(self.stop_point())
         elif req == R.RESUME:
             self.motion = None  # ends a tracking recovery (one motion at a time)
             self._reseed()
@@ -76,9 +77,14 @@ class RequestsMixin(StepState):
             self._event("info", "resume", "run resumed (setpoints re-seeded from measured state)")
         elif req == R.ABORT:
             reason = (p.payload or {}).get("reason", "operator") if isinstance(p.payload, dict) else "operator"
-            if self.state == State.HOMING:
+            homing = self.state == State.HOMING
+            if homing:
                 self._safe_call("slide", self.rig.slide.feed_hold)
+            # a paused run is at rest already; a tracking recovery has no view of the tip to settle on
+            moved = self.state == State.RUNNING or isinstance(self.motion, (Jog, Settle))
             self._stop_motion(f"aborted: {reason}")
+            if moved and not homing:  # stop where the tip is, not where the last (leading) command goes
+                self._settle_at(self.stop_point())
         elif req == R.JOG:
             self._start_jog(p.payload, p.owner)
         self.sup.transition(req)

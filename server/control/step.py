@@ -22,7 +22,7 @@ from vertip.server.config import ServerConfig
 from vertip.server.control.devices import DeviceIO, DeviceLate, DeviceReadings
 from vertip.server.control.health import HealthMixin
 from vertip.server.control.inputs import BloodInput, accept
-from vertip.server.control.motion import Homing, Jog, advance_run, next_trial, trial_over
+from vertip.server.control.motion import SETTLE_S, Homing, Jog, Settle, advance_run, next_trial, trial_over
 from vertip.server.control.records import EventRecord, RunTag, TickRecord, vec3
 from vertip.server.control.recovery import FRESH_S, Recovery, RecoveryMixin
 from vertip.server.control.requests import RequestsMixin
@@ -64,7 +64,8 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
         self.device_issues: dict[str, str] = {}  # device -> last failure (cleared when it reads again)
         self.health_issue: str | None = None
         self.run: RunState | None = None
-        self.motion: Jog | Homing | Recovery | None = None  # one motion at a time (a run is self.run)
+        self.motion: Jog | Homing | Recovery | Settle | None = None  # one at a time (a run is self.run)
+        self.last_desired: np.ndarray | None = None  # the reference of the last tick's motion
         self.runs: collections.OrderedDict[str, RunState] = collections.OrderedDict()
         self.last_cmd: Command | None = None
         self.slide_target: float | None = None
@@ -130,6 +131,7 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
         self._apply_requests(now)
         c3 = time.perf_counter()
         desired, out = self._act(now, dt)
+        self.last_desired = None if desired is None else np.asarray(desired, float)
         c4 = time.perf_counter()
         # where the tick's time goes (ms): read devices, track+estimate, supervise, control+write
         self.stage_ms = (1e3 * (c1 - c0), 1e3 * (c2 - c1), 1e3 * (c3 - c2), 1e3 * (c4 - c3))
@@ -200,6 +202,12 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
         elif st == State.PAUSED and isinstance(self.motion, Recovery):
             self._recovery_step(now, dt)
             return None, None
+        elif st in (State.READY, State.PAUSED) and isinstance(self.motion, Settle):
+            m = self.motion
+            desired, out = m.point_mm.copy(), self._control(m.point_mm, np.zeros(3), now, dt)
+            m.ticks_left -= 1
+            if m.ticks_left <= 0 and self.motion is m:
+                self.motion = None  # the last command is now the still one: held from here
         if self.state in (State.ENABLED, State.READY, State.PAUSED) and self.last_cmd is not None and out is None:
             self._write(self.last_cmd)  # hold: keeps the servo watchdog fed, pose unchanged
         return desired, out
@@ -239,6 +247,8 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
             else:
                 self._end_run("done", "completed")
                 self.sup.transition(R.FINISH)
+        if self.run is None and self.state == State.READY:  # ended: come to rest on its last point
+            self._settle_at(rt.ref_mm)
         return rt.ref_mm, out
 
     def _home_step(self, now: float, dt: float) -> None:
@@ -393,6 +403,29 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
         except Exception as exc:
             self._event("error", "safe_state", f"{device}: {type(exc).__name__}: {exc}")
             return False
+
+    def _settle_at(self, point_mm: np.ndarray | None) -> None:
+        """Bring the tip to rest at ``point_mm`` (see Settle); None: hold the cables where they are."""
+        if point_mm is None or not np.all(np.isfinite(point_mm)):
+            self.motion = None
+            self._hold_here()
+            return
+        self.motion = Settle(np.asarray(point_mm, float).copy(), max(1, round(SETTLE_S / self.cfg.period_s)))
+
+    def stop_point(self) -> np.ndarray | None:
+        """Where a stopped motion comes to rest: the reference it had reached (the closed loop held the
+        tip on it; the camera's view of the tip is a frame's latency behind: 3.7 mm at 73 mm/s), else
+        the measured tip."""
+        if self.last_desired is not None and np.all(np.isfinite(self.last_desired)):
+            return self.last_desired.copy()
+        return self.measured_tip()
+
+    def measured_tip(self) -> np.ndarray | None:
+        """The estimate's tip ((3,) mm, RCM) when tracking is valid, else None."""
+        ts = self.tip_state
+        if ts is None or not ts.valid or not np.all(np.isfinite(ts.tip_mm)):
+            return None
+        return np.asarray(ts.tip_mm, float).copy()
 
     def _hold_here(self) -> None:
         """Hold the measured pose: last command = what the actuators read now."""

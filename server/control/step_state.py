@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from vertip.drivers.interfaces import CableReading, SlideState
     from vertip.server.config import ServerConfig
     from vertip.server.control.devices import DeviceIO
-    from vertip.server.control.motion import Homing, Jog
+    from vertip.server.control.motion import Homing, Jog, Settle
     from vertip.server.control.recovery import Recovery
     from vertip.server.control.supervisor import Supervisor
     from vertip.server.pipeline import Pipeline
@@ -40,7 +40,7 @@ class StepState:
     fault: dict[str, Any] | None
     health_issue: str | None
     run: RunState | None
-    motion: Jog | Homing | Recovery | None
+    motion: Jog | Homing | Recovery | Settle | None
     runs: collections.OrderedDict[str, RunState]
     last_cmd: Command | None
     slide_target: float | None
@@ -73,6 +73,12 @@ class StepState:
         def _safe_call(self, device: str, fn: Callable[..., Any], *args: Any) -> bool: ...
 
         def _hold_here(self) -> None: ...
+
+        def _settle_at(self, point_mm: np.ndarray | None) -> None: ...
+
+        def measured_tip(self) -> np.ndarray | None: ...
+
+        def stop_point(self) -> np.ndarray | None: ...
 
         def _reseed(self) -> None: ...
 
