@@ -5,7 +5,7 @@ import pytest
 
 from vertip.core.errors import InvalidInputError
 from vertip.core.suction import PlaneHomography
-from vertip.core.suction.field import Source, fill_basin, make_field, step_field
+from vertip.core.suction.field import Source, fill_basin, highest_tissue_mm, make_field, step_field
 from vertip.core.suction.field_scenes import SCENES, FieldRenderer, make_field_scene
 from vertip.core.suction.monitor import BloodMonitor
 
@@ -125,6 +125,44 @@ def test_live_mode_takes_a_fed_pool_where_its_bleed_runs_from():
     assert ups, res.events
     x, y = (float(v) for v in re.search(r"runs from \(([-\d.]+), ([-\d.]+)\)", ups[0]).groups())
     assert np.hypot(x - src.x_mm, y - src.y_mm) < 5.0, ups[0]
-    # measured 0.94 at 14 s (0.72 dwelling at the pool's low point only)
+    # measured 0.887 at 14 s, immersion 0.99 (0.857 and 0.77 pulsing by the level estimate over a
+    # 2-4 mm deep fed pool, and pumping air at the drained bleed; 0.94 before a7b5c84 drew a pool
+    # through the air from 8 mm away; 0.72 dwelling at the pool's low point only)
     assert res.removed_fraction >= 0.88
     assert res.tissue_contacts == 0 and res.immersion_fraction >= 0.9
+
+
+def test_an_opening_on_the_tissue_is_sealed_and_one_only_touching_the_surface_skims_around_itself():
+    """Scraping does not clear the field: a tip at (or pushed below) the tissue draws nothing; a tip
+    whose meniscus only touches the surface skims the liquid around its opening, not the field."""
+    floor = _bowl()
+    f = make_field(floor, fill_basin(floor, (15, 15), 500.0, 1.0), origin_mm=(0, 0), cell_mm=1.0)
+    (top,) = highest_tissue_mm(floor, (0.0, 0.0), 1.0, np.array([[15.0, 15.0]]), 3.6)
+    at_tissue = Z - float(top)  # the highest tissue under the 3.6 mm opening at (15, 15)
+    for z in (at_tissue, at_tissue + 2.0):  # on it, and 2 mm "into" it
+        g = step_field(f, dt_s=0.1, tip_mm=np.array([15.0, 15.0, z]), pump_on=True, work_plane_z_mm=Z)
+        assert g.last_clearance_mm <= 0 and g.removed_mm3 == 0.0
+    ok = step_field(f, dt_s=0.1, tip_mm=np.array([15.0, 15.0, at_tissue - 0.5]), pump_on=True, work_plane_z_mm=Z)
+    assert ok.removed_mm3 == pytest.approx(80 * 1000 / 60 * 0.1, rel=1e-6)
+    # a level film of 0.2 mm on a flat floor (no flow): touching it (0.1 mm above its surface) the
+    # opening skims the liquid around itself only; under it (0.1 mm above the tissue) it draws wide
+    flat = np.zeros((30, 30))
+    g = make_field(flat, np.full((30, 30), 0.2), origin_mm=(0, 0), cell_mm=1.0)
+    far = (np.arange(30)[None, :] + 0.5 - 15.0) ** 2 + (np.arange(30)[:, None] + 0.5 - 15.0) ** 2 > 6.0**2
+    skim = step_field(g, dt_s=0.1, tip_mm=np.array([15.0, 15.0, Z - 0.3]), pump_on=True, work_plane_z_mm=Z)
+    assert skim.last_immersion_mm < 0 and skim.removed_mm3 > 0
+    assert 0.2 - skim.depth_mm[far].min() < 1e-3  # nothing from beyond 6 mm
+    under = step_field(g, dt_s=0.1, tip_mm=np.array([15.0, 15.0, Z - 0.1]), pump_on=True, work_plane_z_mm=Z)
+    assert under.last_immersion_mm > 0 and 0.2 - under.depth_mm[far].min() > 1e-3
+
+
+def test_the_paper_pass_is_graded_like_the_live_mode_its_tip_rests_on_the_tissue_it_is_sent_into():
+    """The open-loop schedule over a flat plane sends the tip under the tissue where the container
+    rises: the tissue stops it (a contact, timed), and the sealed opening draws nothing there."""
+    from vertip.core.suction.live import LiveConfig, run_live
+
+    res = run_live(make_field_scene("pool"), HOM, work_plane_z_mm=Z, config=LiveConfig(mode="paper", t_max_s=12.0))
+    assert res.tissue_contacts >= 1 and res.tissue_contact_s > 1.0
+    assert res.immersion_fraction < 0.5  # (measured 0.0: in the air or on the tissue)
+    assert res.removed_fraction < 0.98  # no clearing by scraping
+

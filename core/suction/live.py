@@ -14,7 +14,8 @@ the nozzle in them and measured by BloodMonitor at ``monitor_hz``, exactly as on
   turned into a volume by the tissue map, and lowered by Q dt while the pump runs; the tip goes
   ``depth_mm + drawdown_mm`` under it (the nozzle draws the surface down around itself), never
   closer than ``floor_margin_mm`` to the tissue under the opening, and the pump runs only while
-  the estimated liquid there is deep enough and the tip is on its target (it lags). A pool that
+  the estimated liquid there is deep enough, or the ring round the tube shows deep blood (the
+  estimate cannot know a bleed's inflow), and the tip is on its target (it lags). A pool that
   does not drain to its point is swept along an in-blood re-plan; a new pool (bleeding) is
   drained again; it is clear when less than ``pool_min_mm2`` of blood is measured (continuous
   mode: it keeps watching until ``t_max_s``).
@@ -34,6 +35,7 @@ import numpy as np
 
 from vertip.core.errors import InvalidInputError
 
+from .basins import catchments
 from .field import FieldState, step_field
 from .field_scenes import FieldRenderer
 from .homography import PlaneHomography
@@ -67,7 +69,11 @@ class LiveConfig:
     pulse_below_mm: float = 2.5  # live: liquid shallower than floor margin + this: the pump pulses
     pulse_below_bleed_mm: float = 1.5  # ... once a bleed into the pool is estimated (the level tracks it)
     pulse_period_s: float = 0.5  # ... one tick on per period, so the film gathers under the nozzle between
+    deep_ring_share: float = 0.5  # live: at a dwell, this share of the ring round the tube deep (opaque) -> pump on
+    dry_ring_share: float = 0.1  # live: ... less than this deep at a bleed: its blood is taken, drain the pool below
+    gate_s: float = 1.0  # live: ... judged after this long at the bleed
     gate_xy_mm: float = 1.0  # live: pump on only with the tip this close to its target (it lags)
+    film_s: float = 1.0  # live: a shallow pool this long at a dwell, more deep blood in another basin -> go there
     idle_s: float = 2.0  # live: pump held off this long at a dwell with pool left -> sweep it
     stall_s: float = 4.0  # live: a pool that has not shrunk by a fifth in this long is fed (a bleed) -> go upstream
     top_gain: float = 1.5  # live: the pump's share at a bleed, over the share that held the pool below it
@@ -85,7 +91,8 @@ class LiveResult:
     immersion_fraction: float = float("nan")  # of pump-on time: opening under the surface, above the tissue
     pump_on_s: float = 0.0
     air_exposure_s: float = 0.0
-    tissue_contacts: int = 0
+    tissue_contacts: int = 0  # times the opening came down onto the tissue (counted alike in both modes)
+    tissue_contact_s: float = 0.0  # time on it
     replans: int = 0
     path_over_blood_fraction: float = float("nan")
     coverage_fraction: float = float("nan")
@@ -113,6 +120,7 @@ class _Dwell:
         self.top = top  # at the upstream end of blood that keeps coming (a bleed), not at a pool's low point
         self.duty, self.acc = 1.0, 0.0  # top: the pump's share of ticks
         self.ticks = self.on_ticks = 0  # ticks on target, and those with the pump on
+        self.shallow_ticks = 0  # ticks on target with the pump pulsing (a shallow pool estimated)
 
     def at(self, t_s: float) -> tuple[np.ndarray, float, bool, bool]:
         return self.xy, float("nan"), True, False
@@ -191,13 +199,41 @@ def run_live(
     cj = np.floor((monitor.plane_xy[..., 0] - field.origin_mm[0]) / field.cell_mm).astype(int)
     cell_of_px = np.where((ci >= 0) & (ci < r_c) & (cj >= 0) & (cj < c_c), ci * c_c + cj, -1)
     surf = PoolLevel(tissue, field.cell_mm, cell_of_px)
-    pump, idle_s, left_mm2 = False, 0.0, 0.0
+    pump, idle_s, left_mm2, deep_near = False, 0.0, 0.0, 0.0
     blood_near, last_pulse_s = False, -math.inf
     pump_ticks = good_ticks = 0
     t, k = 0.0, 0
     frame_rgb = renderer.render(field.depth_mm, None)
 
     xs_c, ys_c = field.cell_centres_mm()
+    basin = catchments(tissue)  # which low point each cell's liquid runs to
+    px_basin = np.where(cell_of_px >= 0, basin.ravel()[np.clip(cell_of_px, 0, None)], -1)
+    ring_mm = 1.15 * monitor.tip_radius_mm + 3.0  # the tube hides its disk: look in the ring around it
+
+    def _cell(xy: np.ndarray) -> tuple[int, int]:
+        return (
+            int(np.clip((xy[1] - field.origin_mm[1]) // field.cell_mm, 0, r_c - 1)),
+            int(np.clip((xy[0] - field.origin_mm[0]) // field.cell_mm, 0, c_c - 1)),
+        )
+
+    def ring_deep(m: BloodMeasurement) -> float:
+        """The share of the ring around the tube that shows deep (opaque) blood: 0 on a film or dry tissue."""
+        if m.opaque is None or tip is None:
+            return 0.0
+        d = np.hypot(monitor.plane_xy[..., 0] - tip[0], monitor.plane_xy[..., 1] - tip[1])
+        ring = (d > 1.15 * monitor.tip_radius_mm) & (d <= ring_mm)
+        return float(m.opaque[ring].mean()) if ring.any() else 0.0
+
+    def own_deep_mm2(m: BloodMeasurement, xy: np.ndarray) -> float:
+        """Deep blood seen in the catchment of ``xy``, the tube's disk counted at the ring's share."""
+        if m.opaque is None or tip is None:
+            return 0.0
+        d = np.hypot(monitor.plane_xy[..., 0] - tip[0], monitor.plane_xy[..., 1] - tip[1])
+        disk, ring = d <= 1.15 * monitor.tip_radius_mm, (d > 1.15 * monitor.tip_radius_mm) & (d <= ring_mm)
+        mine = px_basin == basin[_cell(xy)]
+        share = float(m.opaque[ring].mean()) if ring.any() else 0.0
+        return _area(monitor, m.opaque & mine & ~disk) + share * _area(monitor, disk & mine)
+
     lift_elev = float(tissue[field.depth_mm > 0].max()) + 1.0 if (field.depth_mm > 0).any() else float(tissue.max())
 
     def foot_cells(xy: np.ndarray) -> np.ndarray:
@@ -251,10 +287,11 @@ def run_live(
             res.replans += 1
         ever_planned = True
 
-    def drain(m: BloodMeasurement, reason: str) -> None:
-        """Dwell at the lowest tissue point under the measured blood: the pool flows to it."""
+    def drain(m: BloodMeasurement, reason: str, where: np.ndarray | None = None) -> None:
+        """Dwell at the lowest tissue point under the measured blood (or under ``where``): the pool flows to it."""
         nonlocal track
-        i, j = np.unravel_index(np.argmin(np.where(m.mask, tissue_px, np.inf)), tissue_px.shape)
+        pick = m.mask if where is None else where
+        i, j = np.unravel_index(np.argmin(np.where(pick, tissue_px, np.inf)), tissue_px.shape)
         track = _Dwell(monitor.plane_xy[i, j], t, m.area_mm2)
         monitor.set_roi(monitor.full_mask(m))
         event(
@@ -296,6 +333,7 @@ def run_live(
                 if tip is not None:
                     dt = np.hypot(monitor.plane_xy[..., 0] - tip[0], monitor.plane_xy[..., 1] - tip[1])
                     hidden = dt <= 1.15 * monitor.tip_radius_mm + 0.5
+                deep_near = ring_deep(m)
                 blood_near = tip is not None and _near(m.mask, monitor, tip[:2], 1.15 * monitor.tip_radius_mm + 3.0)
                 surf.measure(m.mask, _pool_of(m.mask, tissue_px, monitor, target_xy, field), hidden, tissue_px)
                 if pool_mm2 < cfg.pool_min_mm2 and not cleared:
@@ -316,11 +354,24 @@ def run_live(
                 elif not cleared and isinstance(track, _Dwell) and track.top:
                     if t - track.t0_s >= cfg.top_s:
                         drain(m, f"{pool_mm2:.0f} mm^2 of blood below the bleed")
+                    elif t - track.t0_s >= cfg.gate_s and deep_near < cfg.dry_ring_share:
+                        drain(m, f"no deep blood left at the bleed, {pool_mm2:.0f} mm^2 below it")
                 elif not cleared and isinstance(track, _Dwell):
                     # the tube hides the blood in its disk: look in the ring around it too
                     near = _near(m.mask, monitor, track.xy, 1.15 * monitor.tip_radius_mm + 3.0)
+                    other = _deep_elsewhere(m.opaque, monitor, px_basin, basin[_cell(track.xy)], cfg.pool_min_mm2)
                     if not near:
                         drain(m, "the pool here is gone")
+                    elif (
+                        other is not None
+                        and track.shallow_ticks * cfg.dt_s >= cfg.film_s
+                        and _area(monitor, other) > own_deep_mm2(m, track.xy)
+                    ):
+                        # a shallow pool here, more deep blood in another catchment: the film joining
+                        # them hardly flows, so that pool is drained from its own low point
+                        drain(
+                            m, f"shallow here, {_area(monitor, other):.0f} mm^2 of deep blood in another basin", other
+                        )
                     elif t - track.t0_s >= cfg.stall_s and idle_s < cfg.idle_s:
                         # a window: a pool the pump works on that has not shrunk by a fifth in it is fed
                         fed = track.on_ticks >= 0.15 * max(track.ticks, 1)
@@ -367,6 +418,10 @@ def run_live(
                 on_xy = tip is not None and float(np.linalg.norm(tip[:2] - xy)) < cfg.gate_xy_mm
                 if not (sucking and on_xy):
                     pump = False
+                elif isinstance(track, _Dwell) and deep_near >= cfg.deep_ring_share:
+                    # deep blood all round the tube, whatever the estimate says (it cannot know a
+                    # bleed's inflow): the liquid is deep here, so the pump runs
+                    pump = True
                 elif isinstance(track, _Dwell) and track.top:
                     track.acc += track.duty
                     pump = track.acc >= 1.0
@@ -377,6 +432,8 @@ def run_live(
                     pump = True
                 else:  # a shallow pool: short pulses while blood is seen around the tube
                     pump = blood_near and t - last_pulse_s >= cfg.pulse_period_s - 1e-9
+                    if isinstance(track, _Dwell):
+                        track.shallow_ticks += 1
                     if pump:
                         last_pulse_s = t
                 if isinstance(track, _Dwell) and not on_xy and tip is not None:
@@ -405,6 +462,8 @@ def run_live(
                 tip = np.asarray(target, float).copy()
             a = 1.0 - math.exp(-cfg.dt_s / cfg.tip_tau_s)
             tip = tip + a * (np.asarray(target, float) - tip)
+        if tip is not None:  # the (true) tissue stops the tip: commanded under it, it rests on it (a contact)
+            tip[2] = min(float(tip[2]), z0 - float(field.floor_mm[foot_cells(tip[:2])].max()))
         field = step_field(
             field,
             dt_s=cfg.dt_s,
@@ -421,6 +480,7 @@ def run_live(
             touching = field.last_clearance_mm <= 0.0
             if touching and not contact:
                 res.tissue_contacts += 1
+            res.tissue_contact_s += cfg.dt_s * touching
             contact = touching
         if pump:  # immersed: the opening under the liquid's surface and above the tissue (truth)
             pump_ticks += 1
@@ -461,6 +521,21 @@ def _pool_of(
         int(np.clip((y - field.origin_mm[1]) // field.cell_mm, 0, r - 1)),
         int(np.clip((x - field.origin_mm[0]) // field.cell_mm, 0, c - 1)),
     )
+
+
+def _deep_elsewhere(
+    opaque: np.ndarray | None, monitor: BloodMonitor, px_basin: np.ndarray, here: int, min_mm2: float
+) -> np.ndarray | None:
+    """The deep (opaque) blood outside catchment ``here``, in the catchment that shows the most of it,
+    if that is at least ``min_mm2``; else None."""
+    if opaque is None:
+        return None
+    deep = opaque & (px_basin != here) & (px_basin >= 0)
+    if not deep.any():
+        return None
+    area = np.bincount(px_basin[deep], weights=monitor.px_area_mm2[deep])
+    k = int(np.argmax(area))
+    return np.asarray(deep & (px_basin == k)) if area[k] >= min_mm2 else None
 
 
 def _area(monitor: BloodMonitor, mask_small: np.ndarray | None) -> float:

@@ -22,6 +22,7 @@ LIVE_KEYS = (
     "pump_on_s",
     "air_exposure_s",
     "tissue_contacts",
+    "tissue_contact_s",
     "replans",
     "measured_remaining_fraction",
     "duration_s",
