@@ -166,3 +166,21 @@ def test_the_paper_pass_is_graded_like_the_live_mode_its_tip_rests_on_the_tissue
     assert res.immersion_fraction < 0.5  # (measured 0.0: in the air or on the tissue)
     assert res.removed_fraction < 0.98  # no clearing by scraping
 
+
+def test_live_mode_drains_a_basin_a_film_joins_to_an_emptied_one_from_its_own_low_point():
+    """The island scene: the pool around a tissue island is two basins once the saddle between them
+    drains; the film left joining them does not flow. The live mode moves to the other basin's
+    lowest point instead of pulsing the pump in the air over the emptied one."""
+    import re
+
+    from vertip.core.suction.live import LiveConfig, run_live
+
+    res = run_live(make_field_scene("island"), HOM, work_plane_z_mm=Z, config=LiveConfig(mode="live", t_max_s=20.0))
+    moves = [e["message"] for e in res.events if "deep pool elsewhere" in e["message"]]
+    assert moves, res.events
+    x, _ = (float(v) for v in re.search(r"lowest point \(([-\d.]+), ([-\d.]+)\)", moves[0]).groups())
+    assert x > 25.0  # the second basin, across the island (the first one's low point is at x ~ 8)
+    # measured 0.938 removed, immersion 0.92 (never moving: 0.879, the second basin drained only
+    # through the film; moving back and forth on slivers of deep blood: 0.90 removed, 0.66 immersed)
+    assert res.immersion_fraction >= 0.9 and res.tissue_contacts == 0
+    assert res.removed_fraction >= 0.9

@@ -17,8 +17,10 @@ the nozzle in them and measured by BloodMonitor at ``monitor_hz``, exactly as on
   the estimated liquid there is deep enough, or the ring round the tube shows deep blood (the
   estimate cannot know a bleed's inflow), and the tip is on its target (it lags). A pool that
   does not drain to its point is swept along an in-blood re-plan; a new pool (bleeding) is
-  drained again; it is clear when less than ``pool_min_mm2`` of blood is measured (continuous
-  mode: it keeps watching until ``t_max_s``).
+  drained again; a pool left as a film (the pump pulsing) while another catchment of the tissue
+  map shows deep blood is left for that one's low point; a film that pulses do not halve in
+  ``film_stop_s`` is left (too shallow to suck immersed); it is clear when less than
+  ``pool_min_mm2`` of blood is measured (continuous mode: it keeps watching until ``t_max_s``).
 Immersion (graded on the truth): of all pump-on time, the share with the opening under the
 liquid's surface (the mean over the opening, the field's depth map) and above the tissue.
 Ground truth (field volumes) only grades the run.
@@ -73,7 +75,10 @@ class LiveConfig:
     dry_ring_share: float = 0.1  # live: ... less than this deep at a bleed: its blood is taken, drain the pool below
     gate_s: float = 1.0  # live: ... judged after this long at the bleed
     gate_xy_mm: float = 1.0  # live: pump on only with the tip this close to its target (it lags)
+    gate_z_mm: float = 0.5  # ... and this close to its height
+    film_stop_s: float = 2.5  # live: pulsing this long at a dwell, no deep blood near or elsewhere -> stop (a film)
     film_s: float = 1.0  # live: a shallow pool this long at a dwell, more deep blood in another basin -> go there
+    move_min_mm2: float = 40.0  # ... that much at least (less is not worth the trip: it ping-ponged on slivers)
     idle_s: float = 2.0  # live: pump held off this long at a dwell with pool left -> sweep it
     stall_s: float = 4.0  # live: a pool that has not shrunk by a fifth in this long is fed (a bleed) -> go upstream
     top_gain: float = 1.5  # live: the pump's share at a bleed, over the share that held the pool below it
@@ -121,6 +126,7 @@ class _Dwell:
         self.duty, self.acc = 1.0, 0.0  # top: the pump's share of ticks
         self.ticks = self.on_ticks = 0  # ticks on target, and those with the pump on
         self.shallow_ticks = 0  # ticks on target with the pump pulsing (a shallow pool estimated)
+        self.film_mark: tuple[float, float] | None = None  # (t_s, mm^2): the last time its blood shrank
 
     def at(self, t_s: float) -> tuple[np.ndarray, float, bool, bool]:
         return self.xy, float("nan"), True, False
@@ -200,6 +206,7 @@ def run_live(
     cell_of_px = np.where((ci >= 0) & (ci < r_c) & (cj >= 0) & (cj < c_c), ci * c_c + cj, -1)
     surf = PoolLevel(tissue, field.cell_mm, cell_of_px)
     pump, idle_s, left_mm2, deep_near = False, 0.0, 0.0, 0.0
+    shallow_basins: set[int] = set()  # catchments left with only a film (not gone back to unless it bleeds)
     blood_near, last_pulse_s = False, -math.inf
     pump_ticks = good_ticks = 0
     t, k = 0.0, 0
@@ -224,15 +231,15 @@ def run_live(
         ring = (d > 1.15 * monitor.tip_radius_mm) & (d <= ring_mm)
         return float(m.opaque[ring].mean()) if ring.any() else 0.0
 
-    def own_deep_mm2(m: BloodMeasurement, xy: np.ndarray) -> float:
-        """Deep blood seen in the catchment of ``xy``, the tube's disk counted at the ring's share."""
-        if m.opaque is None or tip is None:
+    def own_mm2(seen: np.ndarray | None, xy: np.ndarray) -> float:
+        """Blood of ``seen`` (a monitor mask) in the catchment of ``xy``, the tube's disk at the ring's share."""
+        if seen is None or tip is None:
             return 0.0
         d = np.hypot(monitor.plane_xy[..., 0] - tip[0], monitor.plane_xy[..., 1] - tip[1])
         disk, ring = d <= 1.15 * monitor.tip_radius_mm, (d > 1.15 * monitor.tip_radius_mm) & (d <= ring_mm)
         mine = px_basin == basin[_cell(xy)]
-        share = float(m.opaque[ring].mean()) if ring.any() else 0.0
-        return _area(monitor, m.opaque & mine & ~disk) + share * _area(monitor, disk & mine)
+        share = float(seen[ring].mean()) if ring.any() else 0.0
+        return _area(monitor, seen & mine & ~disk) + share * _area(monitor, disk & mine)
 
     lift_elev = float(tissue[field.depth_mm > 0].max()) + 1.0 if (field.depth_mm > 0).any() else float(tissue.max())
 
@@ -240,6 +247,14 @@ def run_live(
         d2 = (xs_c[None, :] - xy[0]) ** 2 + (ys_c[:, None] - xy[1]) ** 2
         m = d2 <= (0.5 * cfg.footprint_mm) ** 2
         return np.asarray(m if m.any() else d2 <= d2.min() + 1e-9)
+
+    def film_stalled(dwell: _Dwell, mine_mm2: float) -> bool:
+        """Pulsing on a film whose blood (its catchment's) has not halved in ``film_stop_s``."""
+        if dwell.shallow_ticks == 0:
+            return False
+        if dwell.film_mark is None or mine_mm2 < 0.5 * dwell.film_mark[1]:
+            dwell.film_mark = (t, mine_mm2)
+        return t - dwell.film_mark[0] >= cfg.film_stop_s
 
     def event(kind: str, msg: str) -> None:
         res.events.append({"t_s": round(t, 3), "kind": kind, "message": msg})
@@ -296,9 +311,15 @@ def run_live(
         monitor.set_roi(monitor.full_mask(m))
         event(
             "drain",
-            f"{reason}: draining {_area(monitor, m.mask):.0f} mm^2 of pool from its lowest point "
+            f"{reason}: draining {_area(monitor, pick):.0f} mm^2 of pool from its lowest point "
             f"({track.xy[0]:.1f}, {track.xy[1]:.1f}) mm",
         )
+
+    def move_on(m: BloodMeasurement, here: int, deep: np.ndarray, back: str) -> None:
+        """Leave catchment ``here`` (a film left) for the deep blood ``deep`` in another one."""
+        shallow_basins.add(here)
+        why = f"only a film left here, moving {back}to the deep pool elsewhere ({_area(monitor, deep):.0f} mm^2 deep)"
+        drain(m, why, deep)
 
     def at_top(m: BloodMeasurement, reason: str) -> None:
         """Dwell at the upstream end of the measured blood (its upper stream, not the films stranded
@@ -346,6 +367,7 @@ def run_live(
                         break
                 elif cleared and pool_mm2 > max(cfg.pool_min_mm2, 1.5 * left_mm2 + 20.0):
                     cleared = False
+                    shallow_basins.clear()
                     replan(f"bleeding again ({pool_mm2:.0f} mm^2 of pool)", m)
                     drain(m, "bleeding again")
                 elif not cleared and not ever_planned:
@@ -359,19 +381,27 @@ def run_live(
                 elif not cleared and isinstance(track, _Dwell):
                     # the tube hides the blood in its disk: look in the ring around it too
                     near = _near(m.mask, monitor, track.xy, 1.15 * monitor.tip_radius_mm + 3.0)
-                    other = _deep_elsewhere(m.opaque, monitor, px_basin, basin[_cell(track.xy)], cfg.pool_min_mm2)
+                    here = int(basin[_cell(track.xy)])
+                    other = _deep_elsewhere(m.opaque, monitor, px_basin, {here} | shallow_basins, cfg.move_min_mm2)
                     if not near:
                         drain(m, "the pool here is gone")
                     elif (
                         other is not None
                         and track.shallow_ticks * cfg.dt_s >= cfg.film_s
-                        and _area(monitor, other) > own_deep_mm2(m, track.xy)
+                        and _area(monitor, other) > own_mm2(m.opaque, track.xy)
                     ):
                         # a shallow pool here, more deep blood in another catchment: the film joining
-                        # them hardly flows, so that pool is drained from its own low point
-                        drain(
-                            m, f"shallow here, {_area(monitor, other):.0f} mm^2 of deep blood in another basin", other
-                        )
+                        # them hardly flows, so that pool is drained from its own low point (and this
+                        # one is not gone back to for its film: opacity flickers, it ping-ponged)
+                        move_on(m, here, other, "")
+                    elif deep_near < cfg.dry_ring_share and film_stalled(track, own_mm2(m.mask, track.xy)):
+                        back = _deep_elsewhere(m.opaque, monitor, px_basin, {here}, cfg.move_min_mm2)
+                        if back is not None:  # a basin left for its film shows deep blood again
+                            shallow_basins.clear()
+                            move_on(m, here, back, "back ")
+                        else:
+                            cleared, track, left_mm2 = True, None, pool_mm2
+                            event("clear", f"{pool_mm2:.0f} mm^2 of film left, too shallow to suck immersed; stopped")
                     elif t - track.t0_s >= cfg.stall_s and idle_s < cfg.idle_s:
                         # a window: a pool the pump works on that has not shrunk by a fifth in it is fed
                         fed = track.on_ticks >= 0.15 * max(track.ticks, 1)
@@ -452,6 +482,8 @@ def run_live(
                     z = floor_z
                 else:
                     z = z0 - lift_elev
+                if pump and tip is not None and abs(float(tip[2]) - z) > cfg.gate_z_mm:
+                    pump = False  # still coming down to its height (it lags): it would suck air
                 idle_s = 0.0 if pump or not sucking else idle_s + cfg.dt_s
                 if isinstance(track, _Dwell) and on_xy:
                     track.ticks += 1
@@ -524,13 +556,13 @@ def _pool_of(
 
 
 def _deep_elsewhere(
-    opaque: np.ndarray | None, monitor: BloodMonitor, px_basin: np.ndarray, here: int, min_mm2: float
+    opaque: np.ndarray | None, monitor: BloodMonitor, px_basin: np.ndarray, skip: set[int], min_mm2: float
 ) -> np.ndarray | None:
-    """The deep (opaque) blood outside catchment ``here``, in the catchment that shows the most of it,
-    if that is at least ``min_mm2``; else None."""
+    """The deep (opaque) blood outside the catchments ``skip``, in the catchment that shows the most
+    of it, if that is at least ``min_mm2``; else None."""
     if opaque is None:
         return None
-    deep = opaque & (px_basin != here) & (px_basin >= 0)
+    deep = opaque & ~np.isin(px_basin, list(skip)) & (px_basin >= 0)
     if not deep.any():
         return None
     area = np.bincount(px_basin[deep], weights=monitor.px_area_mm2[deep])
