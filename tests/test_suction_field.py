@@ -125,7 +125,7 @@ def test_live_mode_takes_a_fed_pool_where_its_bleed_runs_from():
     assert ups, res.events
     x, y = (float(v) for v in re.search(r"runs from \(([-\d.]+), ([-\d.]+)\)", ups[0]).groups())
     assert np.hypot(x - src.x_mm, y - src.y_mm) < 5.0, ups[0]
-    # measured 0.887 at 14 s, immersion 0.99 (0.857 and 0.77 pulsing by the level estimate over a
+    # measured 0.899 at 14 s, immersion 0.99 (0.857 and 0.77 pulsing by the level estimate over a
     # 2-4 mm deep fed pool, and pumping air at the drained bleed; 0.94 before a7b5c84 drew a pool
     # through the air from 8 mm away; 0.72 dwelling at the pool's low point only)
     assert res.removed_fraction >= 0.88

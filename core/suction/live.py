@@ -43,8 +43,10 @@ from .field_scenes import FieldRenderer
 from .homography import PlaneHomography
 from .level import flow_mm3_s
 from .live_level import PoolLevel
+from .live_masks import area_mm2, blood_within, deep_elsewhere, full_mask, pool_of, small_mask, spot_plan_xy
+from .live_targets import Dwell, Track
 from .monitor import BloodMeasurement, BloodMonitor
-from .plan import SuctionPlan, plan_suction
+from .plan import plan_suction
 
 
 @dataclass(frozen=True)
@@ -116,62 +118,6 @@ class LiveResult:
         }
 
 
-class _Dwell:
-    """Hold the nozzle at one point with the pump on (draining a pool from its deepest point)."""
-
-    def __init__(self, xy: np.ndarray, t0_s: float = 0.0, area_mm2: float = 0.0, top: bool = False):
-        self.xy = np.asarray(xy, float)
-        self.t0_s, self.area_mm2 = t0_s, area_mm2  # when it started and the blood measured then
-        self.top = top  # at the upstream end of blood that keeps coming (a bleed), not at a pool's low point
-        self.duty, self.acc = 1.0, 0.0  # top: the pump's share of ticks
-        self.ticks = self.on_ticks = 0  # ticks on target, and those with the pump on
-        self.shallow_ticks = 0  # ticks on target with the pump pulsing (a shallow pool estimated)
-        self.film_mark: tuple[float, float] | None = None  # (t_s, mm^2): the last time its blood shrank
-
-    def at(self, t_s: float) -> tuple[np.ndarray, float, bool, bool]:
-        return self.xy, float("nan"), True, False
-
-
-class _Track:
-    """A plan's path as a time-parametrised target (x, y), with the pump schedule."""
-
-    def __init__(self, plan: SuctionPlan, t0_s: float):
-        self.xy = np.asarray(plan.robot_path_mm(), float)[:, :2]
-        self.t = np.asarray(plan.path_t_s, float)
-        self.z = np.asarray(plan.tip_z_setpoint_mm, float)
-        self.piece = np.asarray(plan.piece)
-        self.t0 = t0_s
-        self.plan = plan
-
-    def lead_in(self, from_xy: np.ndarray, speed_mm_s: float) -> None:
-        """Travel (pump off, lifted) from where the tip is to the path's start first."""
-        self.from_xy = np.asarray(from_xy, float)
-        self.t_lead = float(np.linalg.norm(self.xy[0] - self.from_xy)) / speed_mm_s
-        self.t0 += self.t_lead
-
-    def at(self, t_s: float) -> tuple[np.ndarray, float, bool, bool]:
-        """(xy, open-loop z, sucking, finished)."""
-        tau = t_s - self.t0
-        lead = getattr(self, "t_lead", 0.0)
-        if tau < 0 and lead > 0:
-            a = float(np.clip(1.0 + tau / lead, 0.0, 1.0))
-            return self.from_xy + a * (self.xy[0] - self.from_xy), float(self.z[0]), False, False
-        x = np.interp(tau, self.t, self.xy[:, 0])
-        y = np.interp(tau, self.t, self.xy[:, 1])
-        k = min(int(np.searchsorted(self.t, tau, side="right")), len(self.t) - 1)
-        return np.array([x, y]), float(np.interp(tau, self.t, self.z)), bool(self.piece[k] >= 0), tau >= self.t[-1]
-
-
-def _spot_plan_xy(mask: np.ndarray, monitor: BloodMonitor) -> np.ndarray | None:
-    """Plane point of the largest measured blob (for slivers no in-blood path fits)."""
-    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return None
-    k = 1 + int(np.argmax(stats[1:, 4]))
-    i, j = np.argwhere(lab == k)[len(np.argwhere(lab == k)) // 2]
-    return np.asarray(monitor.plane_xy[i, j].copy())
-
-
 def run_live(
     field: FieldState,
     homography: PlaneHomography,
@@ -198,7 +144,7 @@ def run_live(
     every = max(1, int(round(1.0 / (cfg.monitor_hz * cfg.dt_s))))
     q_mm3_s = flow_mm3_s(cfg.flow_ml_min)
     tip = None
-    track: _Track | _Dwell | None = None
+    track: Track | Dwell | None = None
     cleared, contact, ever_planned = False, False, False
     r_c, c_c = field.floor_mm.shape
     ci = np.floor((monitor.plane_xy[..., 1] - field.origin_mm[1]) / field.cell_mm).astype(int)
@@ -239,7 +185,7 @@ def run_live(
         disk, ring = d <= 1.15 * monitor.tip_radius_mm, (d > 1.15 * monitor.tip_radius_mm) & (d <= ring_mm)
         mine = px_basin == basin[_cell(xy)]
         share = float(seen[ring].mean()) if ring.any() else 0.0
-        return _area(monitor, seen & mine & ~disk) + share * _area(monitor, disk & mine)
+        return area_mm2(monitor, seen & mine & ~disk) + share * area_mm2(monitor, disk & mine)
 
     lift_elev = float(tissue[field.depth_mm > 0].max()) + 1.0 if (field.depth_mm > 0).any() else float(tissue.max())
 
@@ -248,7 +194,7 @@ def run_live(
         m = d2 <= (0.5 * cfg.footprint_mm) ** 2
         return np.asarray(m if m.any() else d2 <= d2.min() + 1e-9)
 
-    def film_stalled(dwell: _Dwell, mine_mm2: float) -> bool:
+    def film_stalled(dwell: Dwell, mine_mm2: float) -> bool:
         """Pulsing on a film whose blood (its catchment's) has not halved in ``film_stop_s``."""
         if dwell.shallow_ticks == 0:
             return False
@@ -282,11 +228,11 @@ def run_live(
                 max_tip_speed_mm_s=cfg.max_tip_speed_mm_s,
             )
         except InvalidInputError as exc:
-            xy = _spot_plan_xy(m.mask if region is None else _small(region, monitor), monitor)
+            xy = spot_plan_xy(m.mask if region is None else small_mask(region, monitor), monitor)
             event("replan", f"{reason}: no in-blood path ({exc}); dwelling on the largest patch")
-            track = None if xy is None else _Dwell(xy)
+            track = None if xy is None else Dwell(xy)
         else:
-            track = _Track(plan, t)
+            track = Track(plan, t)
             if tip is not None and live:
                 track.lead_in(tip[:2], cfg.max_tip_speed_mm_s)
             monitor.set_roi(plan.mask)
@@ -307,18 +253,20 @@ def run_live(
         nonlocal track
         pick = m.mask if where is None else where
         i, j = np.unravel_index(np.argmin(np.where(pick, tissue_px, np.inf)), tissue_px.shape)
-        track = _Dwell(monitor.plane_xy[i, j], t, m.area_mm2)
+        track = Dwell(monitor.plane_xy[i, j], t, m.area_mm2)
         monitor.set_roi(monitor.full_mask(m))
         event(
             "drain",
-            f"{reason}: draining {_area(monitor, pick):.0f} mm^2 of pool from its lowest point "
+            f"{reason}: draining {area_mm2(monitor, pick):.0f} mm^2 of pool from its lowest point "
             f"({track.xy[0]:.1f}, {track.xy[1]:.1f}) mm",
         )
 
     def move_on(m: BloodMeasurement, here: int, deep: np.ndarray, back: str) -> None:
         """Leave catchment ``here`` (a film left) for the deep blood ``deep`` in another one."""
         shallow_basins.add(here)
-        why = f"only a film left here, moving {back}to the deep pool elsewhere ({_area(monitor, deep):.0f} mm^2 deep)"
+        why = (
+            f"only a film left here, moving {back}to the deep pool elsewhere ({area_mm2(monitor, deep):.0f} mm^2 deep)"
+        )
         drain(m, why, deep)
 
     def at_top(m: BloodMeasurement, reason: str) -> None:
@@ -331,9 +279,9 @@ def run_live(
         lo, hi = np.percentile(el, [70, 90])
         xy = monitor.plane_xy[ii, jj][(el >= lo) & (el <= hi)]
         # the share of the time the pump ran while that pool held its level: the bleed's inflow over Q
-        duty = float(np.clip(track.on_ticks / max(track.ticks, 1), 0.1, 1.0)) if isinstance(track, _Dwell) else 0.3
+        duty = float(np.clip(track.on_ticks / max(track.ticks, 1), 0.1, 1.0)) if isinstance(track, Dwell) else 0.3
         surf.inflow_mm3_s = duty * q_mm3_s  # the pool's level tracking counts the bleed from now on
-        track = _Dwell(xy[np.argmin(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))], t, m.area_mm2, top=True)
+        track = Dwell(xy[np.argmin(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))], t, m.area_mm2, top=True)
         track.duty = min(1.0, cfg.top_gain * duty)  # more than the bleed: its stream drains too
         event(
             "drain",
@@ -348,15 +296,17 @@ def run_live(
             res.measured_remaining_fraction = m.remaining_fraction
             res.removed_curve.append((round(t, 3), round(field.removed_fraction, 4)))
             if live:
-                pool_mm2 = _area(monitor, m.mask)
+                pool_mm2 = area_mm2(monitor, m.mask)
                 target_xy = None if track is None else track.at(t)[0]
                 hidden = None
                 if tip is not None:
                     dt = np.hypot(monitor.plane_xy[..., 0] - tip[0], monitor.plane_xy[..., 1] - tip[1])
                     hidden = dt <= 1.15 * monitor.tip_radius_mm + 0.5
                 deep_near = ring_deep(m)
-                blood_near = tip is not None and _near(m.mask, monitor, tip[:2], 1.15 * monitor.tip_radius_mm + 3.0)
-                surf.measure(m.mask, _pool_of(m.mask, tissue_px, monitor, target_xy, field), hidden, tissue_px)
+                blood_near = tip is not None and blood_within(
+                    m.mask, monitor, tip[:2], 1.15 * monitor.tip_radius_mm + 3.0
+                )
+                surf.measure(m.mask, pool_of(m.mask, tissue_px, monitor, target_xy, field), hidden, tissue_px)
                 if pool_mm2 < cfg.pool_min_mm2 and not cleared:
                     cleared, track, left_mm2 = True, None, pool_mm2
                     event(
@@ -373,29 +323,29 @@ def run_live(
                 elif not cleared and not ever_planned:
                     replan("start", m)  # the operator's plan of everything measured
                     drain(m, "start")
-                elif not cleared and isinstance(track, _Dwell) and track.top:
+                elif not cleared and isinstance(track, Dwell) and track.top:
                     if t - track.t0_s >= cfg.top_s:
                         drain(m, f"{pool_mm2:.0f} mm^2 of blood below the bleed")
                     elif t - track.t0_s >= cfg.gate_s and deep_near < cfg.dry_ring_share:
                         drain(m, f"no deep blood left at the bleed, {pool_mm2:.0f} mm^2 below it")
-                elif not cleared and isinstance(track, _Dwell):
+                elif not cleared and isinstance(track, Dwell):
                     # the tube hides the blood in its disk: look in the ring around it too
-                    near = _near(m.mask, monitor, track.xy, 1.15 * monitor.tip_radius_mm + 3.0)
+                    near = blood_within(m.mask, monitor, track.xy, 1.15 * monitor.tip_radius_mm + 3.0)
                     here = int(basin[_cell(track.xy)])
-                    other = _deep_elsewhere(m.opaque, monitor, px_basin, {here} | shallow_basins, cfg.move_min_mm2)
+                    other = deep_elsewhere(m.opaque, monitor, px_basin, {here} | shallow_basins, cfg.move_min_mm2)
                     if not near:
                         drain(m, "the pool here is gone")
                     elif (
                         other is not None
                         and track.shallow_ticks * cfg.dt_s >= cfg.film_s
-                        and _area(monitor, other) > own_mm2(m.opaque, track.xy)
+                        and area_mm2(monitor, other) > own_mm2(m.opaque, track.xy)
                     ):
                         # a shallow pool here, more deep blood in another catchment: the film joining
                         # them hardly flows, so that pool is drained from its own low point (and this
                         # one is not gone back to for its film: opacity flickers, it ping-ponged)
                         move_on(m, here, other, "")
                     elif deep_near < cfg.dry_ring_share and film_stalled(track, own_mm2(m.mask, track.xy)):
-                        back = _deep_elsewhere(m.opaque, monitor, px_basin, {here}, cfg.move_min_mm2)
+                        back = deep_elsewhere(m.opaque, monitor, px_basin, {here}, cfg.move_min_mm2)
                         if back is not None:  # a basin left for its film shows deep blood again
                             shallow_basins.clear()
                             move_on(m, here, back, "back ")
@@ -411,7 +361,7 @@ def run_live(
                             track.t0_s, track.area_mm2 = t, m.area_mm2
                     elif idle_s >= cfg.idle_s:  # deep blood that does not drain to this point
                         why = f"{pool_mm2:.0f} mm^2 of pool does not drain here, sweeping it"
-                        replan(why, m, _full(monitor, m.mask))
+                        replan(why, m, full_mask(monitor, m.mask))
                         idle_s = 0.0
                 elif not cleared and track is not None and track.at(t)[3]:
                     if idle_s >= cfg.idle_s:
@@ -448,11 +398,11 @@ def run_live(
                 on_xy = tip is not None and float(np.linalg.norm(tip[:2] - xy)) < cfg.gate_xy_mm
                 if not (sucking and on_xy):
                     pump = False
-                elif isinstance(track, _Dwell) and deep_near >= cfg.deep_ring_share:
+                elif isinstance(track, Dwell) and deep_near >= cfg.deep_ring_share:
                     # deep blood all round the tube, whatever the estimate says (it cannot know a
                     # bleed's inflow): the liquid is deep here, so the pump runs
                     pump = True
-                elif isinstance(track, _Dwell) and track.top:
+                elif isinstance(track, Dwell) and track.top:
                     track.acc += track.duty
                     pump = track.acc >= 1.0
                     track.acc -= float(pump)
@@ -462,22 +412,22 @@ def run_live(
                     pump = True
                 else:  # a shallow pool: short pulses while blood is seen around the tube
                     pump = blood_near and t - last_pulse_s >= cfg.pulse_period_s - 1e-9
-                    if isinstance(track, _Dwell):
+                    if isinstance(track, Dwell):
                         track.shallow_ticks += 1
                     if pump:
                         last_pulse_s = t
-                if isinstance(track, _Dwell) and not on_xy and tip is not None:
+                if isinstance(track, Dwell) and not on_xy and tip is not None:
                     # on the way to a dwell: up first, then across, clear of the tissue along the way
                     way = [tip[:2] + a * (xy - tip[:2]) for a in np.linspace(0.0, 1.0, 12)]
                     z = z0 - max(lift_elev, max(float(tissue[foot_cells(p)].max()) for p in way) + 1.5)
                     if tip[2] > z + 0.3:
                         xy = tip[:2].copy()
-                elif isinstance(track, _Dwell) and track.top:  # at the floor where the blood runs
+                elif isinstance(track, Dwell) and track.top:  # at the floor where the blood runs
                     z = floor_z
                 elif sucking and s_now is not None:
                     z = min(z0 - s_now + cfg.depth_mm + cfg.drawdown_mm, floor_z)
                 elif (
-                    isinstance(track, _Dwell) and blood_near
+                    isinstance(track, Dwell) and blood_near
                 ):  # no level left by the estimate, blood seen: pulses at the floor
                     z = floor_z
                 else:
@@ -485,7 +435,7 @@ def run_live(
                 if pump and tip is not None and abs(float(tip[2]) - z) > cfg.gate_z_mm:
                     pump = False  # still coming down to its height (it lags): it would suck air
                 idle_s = 0.0 if pump or not sucking else idle_s + cfg.dt_s
-                if isinstance(track, _Dwell) and on_xy:
+                if isinstance(track, Dwell) and on_xy:
                     track.ticks += 1
                     track.on_ticks += int(pump)
             target = np.r_[xy, z]
@@ -527,63 +477,3 @@ def run_live(
     res.pump_on_s = round(pump_ticks * cfg.dt_s, 3)
     res.immersion_fraction = good_ticks / pump_ticks if pump_ticks else float("nan")
     return res
-
-
-def _pool_of(
-    mask: np.ndarray | None,
-    tissue_px: np.ndarray,
-    monitor: BloodMonitor,
-    target_xy: np.ndarray | None,
-    field: FieldState,
-) -> tuple[int, int] | None:
-    """The lowest tissue cell of the measured pool under the target (or of the lowest pool)."""
-    if mask is None or not mask.any():
-        return None
-    _, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    if target_xy is None:
-        i, j = np.unravel_index(np.argmin(np.where(mask, tissue_px, np.inf)), tissue_px.shape)
-    else:  # the blood pixel nearest the target (the tube hides the blood under it)
-        d = np.hypot(monitor.plane_xy[..., 0] - target_xy[0], monitor.plane_xy[..., 1] - target_xy[1])
-        i, j = np.unravel_index(np.argmin(np.where(mask, d, np.inf)), d.shape)
-    ii, jj = np.nonzero(lab == lab[i, j])
-    k = int(np.argmin(tissue_px[ii, jj]))
-    x, y = monitor.plane_xy[ii[k], jj[k]]
-    r, c = field.floor_mm.shape
-    return (
-        int(np.clip((y - field.origin_mm[1]) // field.cell_mm, 0, r - 1)),
-        int(np.clip((x - field.origin_mm[0]) // field.cell_mm, 0, c - 1)),
-    )
-
-
-def _deep_elsewhere(
-    opaque: np.ndarray | None, monitor: BloodMonitor, px_basin: np.ndarray, skip: set[int], min_mm2: float
-) -> np.ndarray | None:
-    """The deep (opaque) blood outside the catchments ``skip``, in the catchment that shows the most
-    of it, if that is at least ``min_mm2``; else None."""
-    if opaque is None:
-        return None
-    deep = opaque & ~np.isin(px_basin, list(skip)) & (px_basin >= 0)
-    if not deep.any():
-        return None
-    area = np.bincount(px_basin[deep], weights=monitor.px_area_mm2[deep])
-    k = int(np.argmax(area))
-    return np.asarray(deep & (px_basin == k)) if area[k] >= min_mm2 else None
-
-
-def _area(monitor: BloodMonitor, mask_small: np.ndarray | None) -> float:
-    return 0.0 if mask_small is None else float(monitor.px_area_mm2[mask_small].sum())
-
-
-def _full(monitor: BloodMonitor, mask_small: np.ndarray) -> np.ndarray:
-    return np.asarray(cv2.resize(mask_small.astype(np.uint8), monitor.frame_size, interpolation=cv2.INTER_NEAREST) > 0)
-
-
-def _small(mask_full: np.ndarray, monitor: BloodMonitor) -> np.ndarray:
-    return np.asarray(cv2.resize(mask_full.astype(np.uint8), monitor.small, interpolation=cv2.INTER_NEAREST) > 0)
-
-
-def _near(mask_small: np.ndarray | None, monitor: BloodMonitor, xy: np.ndarray, radius_mm: float) -> bool:
-    if mask_small is None or not mask_small.any():
-        return False
-    d = np.hypot(monitor.plane_xy[..., 0] - xy[0], monitor.plane_xy[..., 1] - xy[1])
-    return bool((mask_small & (d <= radius_mm)).any())
