@@ -126,12 +126,15 @@ class SafeJSONResponse(JSONResponse):
 
 def _field_path(loc) -> list[str]:
     """pydantic's error location as the request's field path: ('body', 'rcm_mm', 0, 'tuple[...]', 1)
-    -> ['rcm_mm', '0', '1'] (where the value came from and union-member labels left out)."""
+    -> ['rcm_mm', '0', '1'] (where the value came from and union-member labels left out). A key of
+    the request itself is kept whatever it is called ("body", "" shown as '""')."""
+    parts = list(loc)
+    if parts and parts[0] in ("body", "header", "query", "path", "cookie"):
+        parts = parts[1:]
     return [
-        str(p)
-        for p in loc
-        if p not in ("body", "header", "query", "path")
-        and not (isinstance(p, str) and ("[" in p or p.startswith("function-")))
+        '""' if p == "" else str(p)
+        for p in parts
+        if not (isinstance(p, str) and p and ("[" in p or p.startswith("function-")))
     ]
 
 
@@ -169,9 +172,7 @@ def install_handlers(app: FastAPI) -> None:
         detail = "; ".join(f"{'.'.join(_field_path(e.get('loc', ()))) or 'body'}: {e.get('msg')}" for e in errs[:5])
         if not loc:  # the body itself (missing, not an object): name it so every 422 has a field
             loc = ["body"]
-        return JSONResponse(
-            {"error": "invalid_input", "field": ".".join(loc) or None, "detail": detail}, status_code=422
-        )
+        return JSONResponse({"error": "invalid_input", "field": ".".join(loc), "detail": detail}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):

@@ -84,6 +84,8 @@ def test_lax_types_are_422_naming_the_field_and_nothing_moves(tmp_path):
                 ("/api/runs", {"name": "custom", "points_mm": [[0, 0, 170], [1, 2]]}, "points_mm.1.2"),
                 ("/api/replays", {"recording_id": DEMO.name, "speed": 1e-300}, "speed"),
                 ("/api/suction/start", {"plan_id": "s1", "speed_mm_s": False}, "speed_mm_s"),
+                ("/api/abort", {"": 1}, '""'),  # an unknown key named "" (the fuzzer's find): named, not null
+                ("/api/runs", {"name": "oval", "body": 1}, "body"),
             ]
             for path, body, field in cases:
                 r = await c.post(path, json=body)
