@@ -16,13 +16,14 @@ from typing import Any, cast
 import numpy as np
 
 from vertip.core.errors import LimitError, StaleDataError, VertipError
-from vertip.core.kinematics import config_from_cables, forward
+from vertip.core.kinematics import config_from_cables
 from vertip.core.types import Command
 from vertip.server.config import ServerConfig
 from vertip.server.control.devices import DeviceIO, DeviceLate, DeviceReadings
 from vertip.server.control.health import HealthMixin
 from vertip.server.control.inputs import BloodInput, accept
-from vertip.server.control.motion import SETTLE_S, Homing, Jog, Settle, advance_run, next_trial, trial_over
+from vertip.server.control.motion import Homing, Jog, Settle, advance_run, next_trial, trial_over
+from vertip.server.control.posture import PostureMixin
 from vertip.server.control.records import EventRecord, RunTag, TickRecord, vec3
 from vertip.server.control.recovery import FRESH_S, Recovery, RecoveryMixin
 from vertip.server.control.requests import RequestsMixin
@@ -38,7 +39,7 @@ MOVING = (State.RUNNING, State.HOMING)
 STAGES = ("read", "estimate", "supervise", "act")  # ControlStep.stage_ms, in tick order
 
 
-class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
+class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
     """The loop's state and its tick. Mutable robot state lives only here."""
 
     def __init__(
@@ -404,61 +405,7 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin):
             self._event("error", "safe_state", f"{device}: {type(exc).__name__}: {exc}")
             return False
 
-    def _settle_at(self, point_mm: np.ndarray | None) -> None:
-        """Bring the tip to rest at ``point_mm`` (see Settle); None: hold the cables where they are."""
-        if point_mm is None or not np.all(np.isfinite(point_mm)):
-            self.motion = None
-            self._hold_here()
-            return
-        self.motion = Settle(np.asarray(point_mm, float).copy(), max(1, round(SETTLE_S / self.cfg.period_s)))
-
-    def stop_point(self) -> np.ndarray | None:
-        """Where a stopped motion comes to rest: the reference it had reached (the closed loop held the
-        tip on it; the camera's view of the tip is a frame's latency behind: 3.7 mm at 73 mm/s), else
-        the measured tip."""
-        if self.last_desired is not None and np.all(np.isfinite(self.last_desired)):
-            return self.last_desired.copy()
-        return self.measured_tip()
-
-    def measured_tip(self) -> np.ndarray | None:
-        """The estimate's tip ((3,) mm, RCM) when tracking is valid, else None."""
-        ts = self.tip_state
-        if ts is None or not ts.valid or not np.all(np.isfinite(ts.tip_mm)):
-            return None
-        return np.asarray(ts.tip_mm, float).copy()
-
-    def _hold_here(self) -> None:
-        """Hold the measured pose: last command = what the actuators read now."""
-        if self.reading is None:
-            return
-        q = np.asarray(self.reading.position_mm, float)
-        h = float(self.slide_state.position_mm) if self.slide_state is not None else 0.0
-        self.last_cmd = Command(psi_rad=config_from_cables(self.geometry, q), cables_mm=q, slide_mm=h)
-        self.slide_target = h
-
-    def _reseed(self) -> None:
-        if self.reading is not None and self.slide_state is not None:
-            q = np.asarray(self.reading.position_mm, float)
-            self.controller.reset(config_from_cables(self.geometry, q), float(self.slide_state.position_mm))
-
     def _set_pump(self, on: bool) -> None:
         if on != self.pump_on:
             if self._safe_call("pump", self.rig.pump.set, on) or not on:
                 self.pump_on = on
-
-    def commanded_tip(self) -> np.ndarray:
-        """Model tip of the last command ((3,) mm, RCM); zeros before any command."""
-        if self.last_cmd is None:
-            return np.zeros(3)
-        return np.asarray(forward(self.geometry, self.last_cmd.psi_rad, self.last_cmd.slide_mm).tip_mm, float)
-
-    def reference_tip(self) -> np.ndarray:
-        """Where a relative jog or a run's approach starts: the running jog's target, else the
-        measured tip, else the model tip of the last command (forward(last command) carries the
-        closed loop's correction of the model bias; steps based on it would drift by it)."""
-        if self.jog is not None:
-            return np.asarray(self.jog.target_mm, float).copy()
-        ts = self.tip_state
-        if ts is not None and ts.valid and np.all(np.isfinite(ts.tip_mm)):
-            return np.asarray(ts.tip_mm, float).copy()
-        return self.commanded_tip()

@@ -52,6 +52,7 @@ class StepState:
     _last_seq: int | None
     _last_frame_at: float
     tip_state: TipState | None
+    last_desired: np.ndarray | None  # the reference of the last tick's motion
     reading: CableReading | None
     slide_state: SlideState | None
     run_started_s: float | None
