@@ -63,6 +63,11 @@ class DeviceError(VertipError):
     """A device reported a fault (servo hardware error, GRBL alarm, camera failure)."""
 
 
+class DeviceAlarm(DeviceError):
+    """A device locked itself on an alarm (GRBL ``ALARM:N``): reset it, then home. Shown as that
+    device's alarm, whichever call meets it first (a move or a status read)."""
+
+
 class CommunicationError(DeviceError):
     """A device did not answer, answered garbage, or its port vanished."""
 

@@ -146,6 +146,8 @@ class GrblSlide:
             raise DeviceError("slide is homing")
         if self.resetting:
             raise DeviceError("slide is resetting")
+        if self.link.alarm is not None:  # the alarm itself, not its consequence ("not homed")
+            raise GrblAlarm(self.link.alarm)
         if not self._homed:
             raise DeviceError("slide is not homed: call home() first")
         lo, hi = self.travel_mm

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from vertip.core.errors import DeviceError
+from vertip.core.errors import DeviceAlarm, DeviceError
 
 # GRBL 1.1 error and alarm codes (gnea/grbl doc/markdown/interface.md, csv/error_codes_en_US.csv).
 GRBL_ERRORS = {
@@ -72,7 +72,7 @@ class GrblError(DeviceError):
         super().__init__(f"GRBL error:{code} for {line!r}: {self.meaning}")
 
 
-class GrblAlarm(DeviceError):
+class GrblAlarm(DeviceAlarm):
     """``ALARM:N`` pushed by GRBL (machine locked until reset/unlock)."""
 
     def __init__(self, code: int) -> None:

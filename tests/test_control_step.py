@@ -192,6 +192,26 @@ def test_one_failing_device_is_named_and_the_others_are_still_read(tmp_path, dev
         assert s.loop._last_frame_at == s.clock.t or s.rig.camera.latest() is not None
 
 
+@pytest.mark.parametrize("method", ["state", "move_to"])
+def test_a_device_alarm_is_that_devices_alarm_whichever_call_meets_it_first(tmp_path, method):
+    """GRBL's ALARM:1 reaches the driver on its reader thread: the next status read or the next move
+    raises it. Either way the FAULT is the slide's alarm (reset, then home), not "move failed: not
+    homed" (CI saw that when the move came first)."""
+    from vertip.core.errors import DeviceAlarm
+
+    s = StepRig(tmp_path)
+    s.to_ready()
+
+    def alarm(*_a):
+        raise DeviceAlarm("GRBL ALARM:1: Hard limit triggered")
+
+    setattr(s.rig.slide, method, alarm)
+    s.loop.slide_target = float(s.loop.slide_state.position_mm) - 1.0  # the next write moves the slide
+    s.tick()
+    assert s.loop.state == State.FAULT
+    assert s.loop.fault["kind"] == "slide" and "ALARM:1" in s.loop.fault["detail"], s.loop.fault
+
+
 def test_a_silent_slide_on_hardware_faults_within_two_ticks_without_stalling_the_tick(tmp_path):
     s = StepRig(tmp_path)
     s.to_ready()

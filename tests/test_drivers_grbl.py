@@ -159,6 +159,8 @@ def test_hard_limit_alarm_loses_home_and_blocks_pump(slide, emu):
     emu.trigger_alarm(1)
     st = wait_for(lambda: (s := slide.state()).status == "alarm" and s, timeout_s=BOUND_S)
     assert not st.homed and "Hard limit" in st.alarm
+    with pytest.raises(GrblAlarm, match="ALARM:1"):  # the alarm itself, not its consequence ("not homed")
+        slide.move_to(10.0, 5.0)
     assert not emu.coolant and wait_for(lambda: not pump.is_on())  # the alarm dropped the pump
     t0 = time.monotonic()
     with pytest.raises(GrblAlarm):

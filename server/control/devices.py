@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, cast
 
-from vertip.core.errors import DeviceError
+from vertip.core.errors import DeviceAlarm, DeviceError
 from vertip.core.types import Frame
 from vertip.drivers.interfaces import CableReading, SlideState
 
@@ -140,6 +140,8 @@ class DeviceIO:
             return self.ch[name].call(fn, *args)
         except DeviceLate:
             late.append(name)
+        except DeviceAlarm as exc:
+            errors[name] = f"{name} alarm: {exc}"
         except Exception as exc:
             errors[name] = f"{name}: {type(exc).__name__}: {exc}"
         return None

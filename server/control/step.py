@@ -15,7 +15,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from vertip.core.errors import LimitError, StaleDataError, VertipError
+from vertip.core.errors import DeviceAlarm, LimitError, StaleDataError, VertipError
 from vertip.core.kinematics import config_from_cables
 from vertip.core.types import Command
 from vertip.server.config import ServerConfig
@@ -156,7 +156,10 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
         if r.slide is not None:
             self.slide_state = r.slide
         for name, why in r.errors.items():
-            self._fault("device", why, device=name)
+            if why.startswith(f"{name} alarm: "):  # DeviceIO: the device locked itself (reset, then home)
+                self._fault(name, why)
+            else:
+                self._fault("device", why, device=name)
 
     def _estimate(self, frame, now: float) -> None:
         meas = None
@@ -333,6 +336,8 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
                 self.slide_target = float(self.io.call("slide", self.rig.slide.move_to, h, feed))
             except DeviceLate:
                 pass
+            except DeviceAlarm as exc:  # the alarm reached the move before the status read showed it
+                self._fault("slide", f"slide alarm: {exc}")
             except Exception as exc:
                 self._fault("device", f"slide: move failed: {type(exc).__name__}: {exc}", device="slide")
 
