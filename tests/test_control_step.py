@@ -263,6 +263,9 @@ def test_the_limits_guard_clamps_every_command_before_the_actuators(tmp_path):
     assert sent and max(float(np.max(np.abs(q))) for q in sent) <= g.cable_travel_mm + 1e-9
     assert "cable_travel" in s.loop.last_cmd.clamped
     assert s.loop.slide_target <= g.slide_max_mm + 1e-9
+    # the configuration the step keeps (its model tip, the jog reference) is clamped too
+    assert "theta_max" in s.loop.last_cmd.clamped
+    assert float(np.max(np.asarray(s.loop.last_cmd.psi_rad)[0::2])) <= g.theta_max_rad + 1e-12
 
 
 def test_a_servo_in_hardware_error_is_rebooted_then_reset_and_homed(tmp_path):
