@@ -325,6 +325,8 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
             yield
         finally:
             context.loop_lag.stop()
+            if context.continuous is not None:
+                context.continuous.end("the console is stopping")
             for rp in list(context.replays.values()):
                 rp.control("stop")
             await loop.stop()

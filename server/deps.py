@@ -33,6 +33,7 @@ class AppContext:
     # GET /api/status body for (snapshot object, lease holder); the snapshot is kept, not its id()
     status_cache: tuple | None = None
     loop_lag: Any = None  # server/loop_lag.py: how late this process's event loop runs (telemetry fan-out)
+    continuous: Any = None  # server/suction_continuous.py: the current (or last) continuous suction session
 
 
 # Dependencies are async on purpose: FastAPI runs sync ones in its threadpool, one thread hop

@@ -375,6 +375,8 @@ class ControlLoop(ControlStep):
         }
         self.recorder = Recorder(self.cfg.recordings_dir, spec.name, header, writer=self.rec_writer)
         run.recording_id = self.recorder.id
+        for ev in spec.meta.get("start_events") or ():  # e.g. a continuous suction's re-plan: in this run's recording
+            self._event(str(ev.get("level", "info")), str(ev.get("kind", "")), str(ev.get("message", "")))
 
     def _close_recording(self, run: RunState, end: dict[str, Any]) -> None:
         self._ended.append(run)

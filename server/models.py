@@ -142,8 +142,8 @@ class PlanRequest(Strict):
 
 
 class SuctionStartRequest(Strict):
-    """Body of POST /api/suction/start: the plan, optional flow/depth/speed overrides (a change re-plans), and the
-    cleared fraction to stop at."""
+    """Body of POST /api/suction/start: the plan, optional flow/depth/speed overrides (a change re-plans), the
+    cleared fraction to stop at, and whether to re-plan and go on until the field is clear (``continuous``)."""
 
     plan_id: str = Field(..., max_length=40)
     # None = as planned; a different value re-plans the level following before starting
@@ -154,3 +154,16 @@ class SuctionStartRequest(Strict):
     # (the simulator's pool); None = follow the whole path. Where nothing measures it: the whole path.
     stop_when_cleared: ClearedFraction | None = 0.98
     origin: Literal["api", "browser"] = "api"
+    continuous: bool = Field(
+        False,
+        strict=True,
+        description="continuous suction (needs a plan on a captured endoscope frame): when the run completes and the "
+        "live measurement still shows blood worth a plan (blood left, or outside the plan), the console captures a "
+        "frame, re-plans from the measured blood (same flow, depth, speed, stop_when_cleared) and starts the next run "
+        "on its own, until the field is measured clear, max_replans is reached, or the operator aborts, pauses or "
+        "loses the lease (any of which ends the mode for good). Each re-plan is a 'replan' event in the recording "
+        "of the run it starts",
+    )
+    max_replans: int = Field(
+        20, strict=True, ge=1, le=100, description="continuous only: the most re-plans (runs after the first) it makes"
+    )

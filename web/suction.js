@@ -242,7 +242,8 @@ export function initSuction(app) {
   $("btn-suction-start").addEventListener("click", async () => {
     const flow = Number($("flow").value);
     const r = await app.call("Start suction", () => app.api.post("/api/suction/start",
-      { plan_id: S.planId, flow_ml_min: flow, origin: "browser" }, { timeoutMs: 10000 }));
+      { plan_id: S.planId, flow_ml_min: flow, origin: "browser", continuous: $("suction-continuous").checked },
+      { timeoutMs: 10000 }));
     // (the server logs the run start itself)
     if (r) { S.runId = r.run_id; S.runRecording = r.recording_id || null; S.runImage = view.image; S.runSeen = false; }
   });

@@ -1,5 +1,6 @@
 // After a suction run: its summary (removed fraction, time, volume, immersion), and the re-plan
-// the server proposes when the measured blood departs from the plan (accept / ignore). Mounted
+// the server proposes when the measured blood departs from the plan (accept / ignore); while
+// continuous suction re-plans on its own, its count instead of the proposal. Mounted
 // by live_endoscope.js under the live view and fed its status poll (GET /api/endoscope/status);
 // requests go through the api() it passes in (token and the page's control lease).
 
@@ -33,7 +34,8 @@ export function mountSuctionLive(root, api) {
   // the accepted re-plan's progress and its start button: apart from the proposal, which a newer
   // proposal from the server replaces at any poll
   const flow = el("div", { id: "replan-flow", class: "row wrap", hidden: "" });
-  root.append(summary, proposal, flow);
+  const cont = el("div", { id: "continuous-status", class: "muted", "aria-live": "polite", hidden: "" });
+  root.append(summary, cont, proposal, flow);
   const dismissed = new Set();
   let shownFor = null, asking = false, current = null;
 
@@ -83,7 +85,11 @@ export function mountSuctionLive(root, api) {
 
   return {
     update(status) {
-      renderProposal(status.replan);
+      const c = status.continuous;
+      cont.hidden = !c;
+      if (c) cont.textContent = c.active ? `continuous: ${c.replans} re-plan${c.replans === 1 ? "" : "s"} (${c.phase})`
+        : `continuous ended after ${c.replans} re-plan${c.replans === 1 ? "" : "s"}: ${c.ended}`;
+      renderProposal(c && c.active ? null : status.replan);  // the server re-plans itself meanwhile
       const rid = status.run_id;
       if (rid && status.run_active) { summary.hidden = true; shownFor = null; return; }
       if (!rid || rid === shownFor || asking) return;

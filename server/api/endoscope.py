@@ -107,4 +107,6 @@ async def status(c: AppContext = Depends(ctx)):
     """Endoscope stream statistics: sequence, target and sent frame rates (fps), encode latency. 404 without an
     endoscope."""
     _has_endoscope(c)
-    return hub_of(c).stats()
+    from vertip.server.suction_continuous import continuous_status
+
+    return {**hub_of(c).stats(), "continuous": continuous_status(c)}

@@ -15,6 +15,7 @@ from vertip.server.errors import NotFound, field_error as _field_error
 from vertip.server.models import RunRequest, TrajectoryRequest
 from vertip.server.runs import RunSpec
 from vertip.server.states import Request as Req
+from vertip.server.suction_continuous import end_continuous
 
 router = APIRouter(prefix="/api", tags=["runs"], dependencies=[Depends(require_token)])
 TRAJ_RATE_HZ = 20.0
@@ -107,6 +108,7 @@ async def start_run(request: Request, body: RunRequest, c: AppContext = Depends(
     """Start a tracking run on a named or custom trajectory (201 with the run). 422 when a point leaves the verticalised
     workspace; 409 when another client holds control or the state does not allow it."""
     client_id = take_control(c, request)
+    end_continuous(c, "a trajectory run was requested")
     traj, (ok, rep) = await prepare_trajectory(c, body)
     if not ok:
         raise _field_error(

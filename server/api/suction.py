@@ -343,11 +343,7 @@ async def plan(request: Request, body: PlanRequest, c: AppContext = Depends(ctx)
     s = store(c)
     im = s.image(body.image_id)
     plan_d = await plan_image(c, im, body)
-    pid = f"s{next(_ids)}"
-    plan_d["plan_id"], plan_d["image_id"] = pid, body.image_id
-    s.plans[pid] = plan_d
-    while len(s.plans) > MAX_IMAGES:
-        s.plans.pop(next(iter(s.plans)))
+    keep_plan(c, plan_d, body.image_id)
     if c.scene is not None and plan_d.get("path_rcm_mm") and may_touch_shared_view(c, request):
         c.scene.set_suction(np.asarray(plan_d["path_rcm_mm"]), plan_d.get("region_rcm_mm"))
     if (
@@ -357,6 +353,17 @@ async def plan(request: Request, body: PlanRequest, c: AppContext = Depends(ctx)
     ):
         c.endoscope_hub.show_plan(plan_d)  # viewers see the plan on the live view
     return _jsonable({k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")})
+
+
+def keep_plan(c: AppContext, plan_d: dict[str, Any], image_id: str) -> str:
+    """Store a new plan made on image ``image_id`` (at most ``MAX_IMAGES``, oldest dropped); returns its id."""
+    s = store(c)
+    pid = f"s{next(_ids)}"
+    plan_d["plan_id"], plan_d["image_id"] = pid, image_id
+    s.plans[pid] = plan_d
+    while len(s.plans) > MAX_IMAGES:
+        s.plans.pop(next(iter(s.plans)))
+    return pid
 
 
 def _jsonable(o):
@@ -375,14 +382,29 @@ def _jsonable(o):
 
 @router.post("/start", status_code=201)
 async def start(request: Request, body: SuctionStartRequest, c: AppContext = Depends(ctx), _=Depends(lease_header)):
-    """Start a suction run on a plan (201), replanning first if flow, depth or speed changed. 404 for an unknown plan;
-    409 when another client holds control or the state does not allow it."""
+    """Start a suction run on a plan (201), replanning first if flow, depth or speed changed; with ``continuous``,
+    re-plan and go on until the field is measured clear (server/suction_continuous.py). 404 for an unknown plan; 409
+    when another client holds control or the state does not allow it; 422 for continuous without the live endoscope
+    measurement."""
     client_id = take_control(c, request)
     from vertip.server.states import Request as Req
     from vertip.server.suction_adapter import make_suction_spec, needs_replan
+    from vertip.server.suction_continuous import end_continuous, start_continuous
 
     s = store(c)
     plan_d = s.plan(body.plan_id)
+    rig = getattr(c.loop, "rig", None)
+    has_endoscope = rig is not None and (
+        getattr(rig, "has_endoscope", None) or getattr(rig, "endoscope", None) is not None
+    )
+    watched = s.image(plan_d["image_id"])["source"] == "endoscope" and has_endoscope
+    if body.continuous and not watched:
+        raise field_error(
+            "continuous suction re-plans on the live endoscope measurement: plan on a captured endoscope frame "
+            "(POST /api/suction/capture) of a rig with an endoscope",
+            "continuous",
+        )
+    end_continuous(c, "a new suction run was requested")  # one motion at a time
     changes = needs_replan(plan_d, body)
     if changes:  # level following depends on flow, depth and speed: redo the plan with them
         req = plan_d["_request"].model_copy(update=changes)
@@ -393,12 +415,11 @@ async def start(request: Request, body: SuctionStartRequest, c: AppContext = Dep
     tissue = await _in_executor(c, suction_field.tissue_map_of, c)  # blocking (a pipe call on `serve`)
     spec = make_suction_spec(c.config.geometry, plan_d, body, client_id, tissue_map=tissue)
     snap = await c.loop.request(Req.RUN, spec)
-    rig = getattr(c.loop, "rig", None)
-    has_endoscope = rig is not None and (
-        getattr(rig, "has_endoscope", None) or getattr(rig, "endoscope", None) is not None
-    )
-    if s.image(plan_d["image_id"])["source"] == "endoscope" and has_endoscope:
+    rid = snap["run"]["run_id"]
+    if watched:
         from vertip.server.endoscope_stream import hub_of
 
-        hub_of(c).watch_run(snap["run"]["run_id"], plan_d)  # measured remaining blood -> stop when cleared
-    return {"run_id": snap["run"]["run_id"], "recording_id": snap["run"]["recording_id"], "run": snap["run"]}
+        hub_of(c).watch_run(rid, plan_d)  # measured remaining blood -> stop when cleared
+    if body.continuous:  # runs in this request's context: its arrival number (an abort after it ends its runs)
+        start_continuous(c, client_id=client_id, body=body, plan_d=plan_d, run_id=rid)
+    return {"run_id": rid, "recording_id": snap["run"]["recording_id"], "run": snap["run"]}

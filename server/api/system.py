@@ -12,6 +12,7 @@ from vertip.server.errors import field_error
 from vertip.server.models import AbortRequest, ControlRequest, Empty, JogRequest, ReleaseRequest
 from vertip.server.recording import dumps, software_version
 from vertip.server.states import Request as Req
+from vertip.server.suction_continuous import continuous_status, end_continuous
 
 public = APIRouter(tags=["system"])
 router = APIRouter(prefix="/api", tags=["system"], dependencies=[Depends(require_token)])
@@ -34,6 +35,7 @@ def full_status(c: AppContext, snap: dict | None = None) -> dict:
     snap["control"] = {"holder": c.lease.holder(), "lease_s": c.lease.lease_s}
     snap["viser_url"] = c.viser_url
     snap["events"] = list(c.loop.events)[-20:]
+    snap["suction_continuous"] = continuous_status(c)
     return snap
 
 
@@ -53,6 +55,7 @@ async def status(c: AppContext = Depends(ctx)):
 
 
 async def _do(c: AppContext, req: Req, payload=None) -> dict:
+    end_continuous(c, f"{req.value} requested")  # before any await: a re-plan in progress starts nothing after it
     return full_status(c, await c.loop.request(req, payload))
 
 
@@ -124,6 +127,7 @@ async def jog(request: Request, body: JogRequest, c: AppContext = Depends(ctx), 
     and requested targets (mm). 422 unless exactly one is given or when no pose reaches it; 409 when another client
     holds control or the state does not allow it."""
     take_control(c, request)
+    end_continuous(c, "jog requested")
     loop = c.loop
     if (body.delta_mm is None) == (body.target_mm is None):
         raise field_error(

@@ -17,6 +17,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from vertip.server.auth import LEASE_RE, token_from, token_ok
 from vertip.server.recording import dumps
 from vertip.server.states import Request as Req
+from vertip.server.suction_continuous import end_continuous
 from vertip.server.telemetry_rate import RateError, parse_rate_hz
 
 router = APIRouter(tags=["telemetry"])
@@ -95,6 +96,7 @@ async def telemetry(ws: WebSocket):
                 except RateError as exc:
                     await ws.send_text(dumps({"type": "error", "detail": str(exc)}))
             elif kind == "abort":
+                end_continuous(c, "abort requested (websocket)")
                 loop.submit(Req.ABORT, {"reason": "operator (websocket)"})
             else:
                 await ws.send_text(
