@@ -52,8 +52,9 @@ def runs_of(c):
 
 async def ticks_pass(c, n):
     """Wait until the control loop has ticked ``n`` more times (the server's clock, not ours)."""
-    t0 = c.app.state.ctx.loop.tick_n
-    await until(lambda: c.app.state.ctx.loop.tick_n >= t0 + n, 30, f"{n} ticks")
+    loop = c.app.state.ctx.loop
+    t0 = loop.snapshot["tick"]
+    await until(lambda: loop.snapshot["tick"] >= t0 + n, 30, f"{n} ticks")
 
 
 async def beating(c, stop: asyncio.Event):
@@ -74,8 +75,9 @@ async def start_suction(c, scene="pool", **start):
     assert (await c.post("/api/suction/field/reset", json={"scene": scene})).status_code == 200
     r = await c.post("/api/suction/capture")
     assert r.status_code == 201 and r.json()["calibrated"] is True
-    ((u, v),) = c.app.state.ctx.pool.hom.to_image(np.array([[22.0, 12.0]]))
-    r = await c.post("/api/suction/plan", json={"image_id": r.json()["image_id"], "seed_px": [float(u), float(v)]})
+    iid = r.json()["image_id"]
+    ((u, v),) = c.app.state.ctx.suction.images[iid]["calibration"].to_image(np.array([[22.0, 12.0]]))
+    r = await c.post("/api/suction/plan", json={"image_id": iid, "seed_px": [float(u), float(v)]})
     assert r.status_code == 200, r.text
     r = await c.post("/api/suction/start", json={"plan_id": r.json()["plan_id"], "speed_mm_s": 30, **start})
     assert r.status_code == 201, r.text
@@ -218,5 +220,23 @@ def test_a_lapsed_heartbeat_ends_continuous_suction_and_nothing_restarts(tmp_pat
             assert runs_of(c)[-1] == first and ctx.loop.run_info(first)["state"] == "paused"
             assert session(c).status()["active"] is False and "paused" in session(c).status()["ended"]
             assert (await c.get("/api/status")).json()["state"] == "PAUSED"
+
+    asyncio.run(main())
+
+
+def test_continuous_through_the_control_process_records_the_replan_there(tmp_path):
+    """`vertip serve`'s layout: the loop and its recorder in the control process, the session in this one."""
+
+    async def main():
+        async with running_sim_app(tmp_path, control_process=True, camera_stale_s=3.0) as c:
+            first = await start_suction(c, continuous=True, stop_when_cleared=HALF, max_replans=1)
+            await until(lambda: not session(c).status()["active"], 240, "the continuous session to end")
+            s = session(c).status()
+            assert s["runs"][0] == first and len(s["runs"]) == 2 and s["replans"] == 1, s
+            assert "clear" in s["ended"] or "bound of 1" in s["ended"], s
+            await until(lambda: c.app.state.ctx.loop.run_info(s["runs"][1])["state"] == "done", 60, "run 2 to end")
+            rec_id = c.app.state.ctx.loop.run_info(s["runs"][1])["recording_id"]
+            rec = read_closed_recording(tmp_path / rec_id, timeout_s=10)
+            assert [e["kind"] for e in rec.events].count("replan") == 1 and rec.header["run"]["replan"]["n"] == 1
 
     asyncio.run(main())
