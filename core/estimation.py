@@ -242,6 +242,7 @@ class TipEstimator:
             marker_age_s=ages,
             valid=valid,
             tip_direction=direction,
+            frame_dt_s=self.frame_dt_s,
         )
 
     def _nozzle_direction(self, est: dict[str, np.ndarray]) -> np.ndarray | None:

@@ -80,6 +80,7 @@ class TipState:
     marker_age_s: dict[str, float]  # time since each marker was last measured
     valid: bool  # False until every marker has been seen once
     tip_direction: np.ndarray | None = None  # (3,) unit nozzle axis toward the tip markers (line fit of the three)
+    frame_dt_s: float | None = None  # the camera's running frame interval the estimate is built on (s)
 
     @property
     def tip_mm(self) -> np.ndarray:

@@ -48,6 +48,38 @@ def test_discrete_gain_is_rate_independent():
         ControllerConfig(cable_preload_mm=-0.1)
 
 
+def test_task_gain_rises_with_the_camera_rate_as_its_square_root():
+    c = ControllerConfig()
+    assert c.task_gain(0.05, None) == pytest.approx(c.k_task)  # the camera k_task is set for
+    assert c.task_gain(0.05, 1 / 20) == pytest.approx(c.k_task)
+    assert c.task_gain(0.05, 1 / 60) == pytest.approx(1 - (1 - c.k_task) ** math.sqrt(3))  # 0.25 -> 0.39
+    assert c.task_gain(0.01, 1 / 60) == pytest.approx(1 - (1 - c.k_task) ** (math.sqrt(3) / 5))  # per 100 Hz tick
+    assert c.task_gain(0.05, 1 / 1000) == pytest.approx(1 - (1 - c.k_task) ** 2)  # clipped at 2x bandwidth
+    assert c.task_gain(0.05, 1.0) == pytest.approx(1 - (1 - c.k_task) ** 0.5)  # and at 1/2
+
+
+def test_the_law_takes_a_faster_cameras_estimate_with_more_gain():
+    """One tick from the same offset: the correction on a 60 fps estimate is the 60 fps gain's share."""
+
+    def first_step(frame_dt_s):
+        ctrl = TipController(G, ControllerConfig())
+        plant = PcPlant(G, PlantParams(quantise=False))
+        ctrl.reset(np.zeros(4), 20.0)
+        plant.reset(np.zeros(6), 20.0)
+        s = plant.state
+        ref = s.seg_tips_mm[-1] + np.array([2.0, 0.0, 0.0])
+        st_ = replace(_state(s.seg_tips_mm, 0.0, direction=s.tip_rotation[:, 2]), frame_dt_s=frame_dt_s)
+        ctrl.update(ref, None, st_, 0.0, 0.05)  # the first tick re-seeds from the measured state
+        du0 = ctrl._du.copy()
+        ctrl.update(ref, None, replace(st_, t_s=0.05), 0.05, 0.05)
+        return ctrl._du - du0  # the feedback's correction this tick (gain x the Gauss-Newton step)
+
+    slow, fast = first_step(1 / 20), first_step(1 / 60)
+    ratio = np.linalg.norm(fast) / np.linalg.norm(slow)
+    c = ControllerConfig()
+    assert ratio == pytest.approx(c.task_gain(0.05, 1 / 60) / c.k_task, rel=0.1), ratio
+
+
 def test_measured_config_inverts_forward():
     psi = np.array([0.7, 0.4, 0.5, -2.0])
     pose = forward(G, psi, 12.0)
@@ -248,6 +280,7 @@ DESIGN_FIELDS = {
     "kp",
     "kz",
     "k_task",
+    "k_task_camera_fps",  # a property of the camera, not the plant
     "reference_rate_hz",
     "lead_s",
     "lag_inversion",

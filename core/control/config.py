@@ -5,6 +5,7 @@ Every bad value raises :class:`~vertip.core.errors.ConfigError` naming the key (
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,11 @@ class ControllerConfig:
     # slow rows' error was mostly camera noise fed back (cosserat square without noise: 0.14 mm, with
     # 0.47); 0.25 instead of 0.35 passes less of it and loses nothing on the fast star (issue 13)
     k_task: float = 0.25
+    # ... set for a camera at this rate. A faster camera's noise averages out over more frames, so the
+    # bandwidth rises as sqrt(fps / this) (the steady-state Kalman gain of a random walk seen in white
+    # noise: bandwidth ~ sqrt(q / r), r ~ 1 / fps), clipped to [1/2, 2]. At 60 fps: 0.25 -> 0.39 per
+    # 20 Hz tick; fast star at 100 Hz 0.45 mm / 0.56 deg -> 0.48 / 0.45 (paper plant, ground truth)
+    k_task_camera_fps: float = 20.0
     reference_rate_hz: float = 20.0
     lead_s: float | None = None  # feed-forward lead along ref_vel; None: 0 (paper), one tick (improved)
     lag_inversion: bool | None = None  # invert the nominal body lag (deadbeat on the model); None: improved only
@@ -76,6 +82,7 @@ class ControllerConfig:
         check_each("kp", kp.tolist(), gt=0, lt=1)
         check("kz", self.kz, gt=0, lt=1)
         check("k_task", self.k_task, gt=0, lt=1)
+        check("k_task_camera_fps", self.k_task_camera_fps, gt=0)
         check("lambda_", self.lambda_, gt=0)
         check("reference_rate_hz", self.reference_rate_hz, gt=0)
         if self.lead_s is not None:
@@ -110,6 +117,15 @@ class ControllerConfig:
     def inverts_lag(self) -> bool:
         """Whether the command inverts the identified body lag ``model_lag_s`` (default: improved law only)."""
         return (self.law == "improved") if self.lag_inversion is None else bool(self.lag_inversion)
+
+    def task_gain(self, dt_s: float, frame_dt_s: float | None) -> float:
+        """The improved law's gain for a tick of ``dt_s`` on measurements ``frame_dt_s`` apart (None:
+        the camera rate ``k_task`` is set for): ``k_task`` per reference tick, its bandwidth scaled
+        by sqrt(camera fps / k_task_camera_fps) within [1/2, 2]."""
+        scale = 1.0
+        if frame_dt_s is not None and math.isfinite(frame_dt_s) and frame_dt_s > 0:
+            scale = min(2.0, max(0.5, math.sqrt(1.0 / (frame_dt_s * self.k_task_camera_fps))))
+        return float(self.gain_per_dt(self.k_task, dt_s * scale))
 
     def gain_per_dt(self, k_tick: np.ndarray | float, dt_s: float) -> np.ndarray:
         """K_dt = 1 - (1 - K_tick)^(rate * dt): the same decay per second at any tick rate."""

@@ -197,7 +197,7 @@ class TipController:
                 y = np.concatenate([tips[-1], t_cfg + self._t_bias])
                 e_y = np.concatenate([ref, [0.0, 0.0]]) - y
                 step = np.linalg.solve(jac.T @ jac + c.damping * np.eye(5), jac.T @ e_y)
-                k = float(c.gain_per_dt(c.k_task, dt_s))
+                k = c.task_gain(dt_s, state.frame_dt_s)
                 self._du = self._du + k * step[:4]
                 self._dh = self._dh + k * float(step[4])
             self._bound_integrators(du_old)
