@@ -127,3 +127,13 @@ def test_doctor_on_a_camera_less_rig(tmp_path, capsys):
         report = doctor.diagnose(str(p), emulate=True)
         cam = next(c for c in report["checks"] if c["name"] == "camera")
         assert report["ok"] and cam["ok"] and cam["summary"].startswith(summary), cam
+
+
+def test_doctor_scan_emulate_shows_a_found_rig(capsys):
+    """`vertip doctor --scan --emulate`: the emulated factory-set rig (six servos at 57600 bps, a GRBL
+    Uno) is found as a real one would be (before: the flag was ignored and nothing was found)."""
+    rc = main(["doctor", "--scan", "--emulate", "--port", "/nonexistent-port", "--bauds", "1000000,57600", "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert [(len(b["servos"]), b["baud_bps"]) for b in report["buses"]] == [(6, 57_600)]
+    assert [g["version"] for g in report["grbl"]] == ["1.1h"]

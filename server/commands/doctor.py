@@ -50,7 +50,10 @@ def register(subparsers) -> None:
         help="write the servo EEPROM setup (torque off) and GRBL $20/$22/$102/$132 where they differ",
     )
     p.add_argument(
-        "--emulate", action="store_true", help="start the device emulators and point the config's ports at them"
+        "--emulate",
+        action="store_true",
+        help="start the device emulators and point the config's ports at them (--scan: scan the emulators' ports, six "
+        "factory-set servos and a GRBL board, to see what a found rig looks like)",
     )
     p.set_defaults(func=run)
 
@@ -316,7 +319,17 @@ def run_scan(args: argparse.Namespace) -> int:
     from vertip.drivers.scan import SCAN_BAUDS, scan
 
     bauds = SCAN_BAUDS if not args.bauds else tuple(int(b) for b in args.bauds.split(","))
-    report = scan(args.port, bauds=bauds).to_dict()
+    if getattr(args, "emulate", False):
+        from vertip.drivers.emulators import DynamixelBusEmulator, GrblEmulator
+
+        # factory-set servos (57600 bps) and a GRBL Uno on ptys: the scan finds them as it would the rig
+        with (
+            DynamixelBusEmulator([1, 2, 3, 4, 5, 6], configured=False, baud_bps=57_600) as bus,
+            GrblEmulator(baud_bps=115_200) as grbl,
+        ):
+            report = scan([bus.port, grbl.port, *(args.port or [])], bauds=bauds).to_dict()
+    else:
+        report = scan(args.port, bauds=bauds).to_dict()
     if args.json:
         json.dump(report, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")
