@@ -47,6 +47,18 @@ SCENARIOS = ("ideal", "paper", "harsh")
 NOZZLE_MARKER_OFFSETS_MM = DEFAULT_MARKER_LAYOUT.nozzle_offsets_mm  # the simulator paints the default layout
 
 
+def body_markers(seg_tips_mm: np.ndarray, nozzle_axis: np.ndarray) -> dict[str, np.ndarray]:
+    """Marker centres (mm) of a pose: the two segment tips and the nozzle markers at their offsets
+    along the unit nozzle axis ``nozzle_axis`` (the distal tip frame's z), the default layout."""
+    tip = seg_tips_mm[-1]
+    return {
+        "seg1_tip": seg_tips_mm[0].copy(),
+        "seg2_tip": tip.copy(),
+        "tip_marker_1": tip + NOZZLE_MARKER_OFFSETS_MM[0] * nozzle_axis,
+        "tip_marker_2": tip + NOZZLE_MARKER_OFFSETS_MM[1] * nozzle_axis,
+    }
+
+
 @dataclass(frozen=True)
 class PlantParams:
     """Deviations of the simulated robot from the PCC model. Zero/one everywhere = ideal."""
@@ -227,12 +239,7 @@ class PcPlant:
         else:
             tips, r = self._fk.pose(self._u, h)  # = forward(g, psi, h) to ~1e-13 mm, without numpy overhead
         t = r[:, 2]
-        markers = {
-            "seg1_tip": tips[0].copy(),
-            "seg2_tip": tips[1].copy(),
-            "tip_marker_1": tips[1] + NOZZLE_MARKER_OFFSETS_MM[0] * t,
-            "tip_marker_2": tips[1] + NOZZLE_MARKER_OFFSETS_MM[1] * t,
-        }
+        markers = body_markers(tips, t)
         tip_angle_deg = math.degrees(math.atan2(math.hypot(t[0], t[1]), t[2]))
         return PlantState(
             t_s=self._t,

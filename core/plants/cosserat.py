@@ -48,7 +48,7 @@ import numpy as np
 from ..config import RobotGeometry
 from ..errors import InvalidInputError
 from ..kinematics import segment_config_from_position, segment_rotation
-from ..plant import NOZZLE_MARKER_OFFSETS_MM, PlantState
+from ..plant import NOZZLE_MARKER_OFFSETS_MM, PlantState, body_markers
 
 GRAVITY_MM_S2 = 9810.0
 
@@ -370,12 +370,7 @@ class CosseratPlant:
         r1 = segment_rotation(float(th1), float(ph1))
         th2, ph2 = segment_config_from_position(r1.T @ (tips[1] - tips[0]))
         psi = np.array([float(th1), float(ph1), float(th2), float(ph2)])
-        markers = {
-            "seg1_tip": tips[0].copy(),
-            "seg2_tip": tips[1].copy(),
-            "tip_marker_1": tips[1] + NOZZLE_MARKER_OFFSETS_MM[0] * t,
-            "tip_marker_2": tips[1] + NOZZLE_MARKER_OFFSETS_MM[1] * t,
-        }
+        markers = body_markers(tips, t)
         tip_angle_deg = math.degrees(math.atan2(math.hypot(t[0], t[1]), t[2]))
         return RodPlantState(
             t_s=self._t,

@@ -11,7 +11,7 @@ import numpy as np
 
 from vertip.core.config import RobotGeometry
 from vertip.core.kinematics import forward
-from vertip.core.plant import NOZZLE_MARKER_OFFSETS_MM, PlantState
+from vertip.core.plant import PlantState, body_markers
 
 
 def sim_camera_renderer(geometry: RobotGeometry, *, jpeg_quality: int = 80) -> Callable[[dict[str, Any]], bytes | None]:
@@ -32,12 +32,7 @@ def sim_camera_renderer(geometry: RobotGeometry, *, jpeg_quality: int = 80) -> C
         pose = forward(geometry, np.asarray(psi, float), float(h))
         tips = pose.seg_tips_mm
         t = pose.tip_rotation[:, 2]
-        markers = {
-            "seg1_tip": tips[0],
-            "seg2_tip": tips[-1],
-            "tip_marker_1": tips[-1] + NOZZLE_MARKER_OFFSETS_MM[0] * t,
-            "tip_marker_2": tips[-1] + NOZZLE_MARKER_OFFSETS_MM[1] * t,
-        }
+        markers = body_markers(tips, t)
         state = PlantState(
             t_s=float(tick["t_s"]),
             psi_true=np.asarray(psi, float),
