@@ -125,6 +125,7 @@ class DeviceReadings:
     frame: Frame | None
     errors: dict[str, str] = field(default_factory=dict)  # device -> why it failed (named)
     late: tuple[str, ...] = ()  # devices that did not answer in budget this tick
+    alarms: tuple[str, ...] = ()  # devices among ``errors`` that locked themselves (DeviceAlarm: reset, then home)
 
 
 class DeviceIO:
@@ -135,13 +136,14 @@ class DeviceIO:
         self.action_budget_s = action_budget_s
         self.ch = {n: DeviceChannel(n, budget_s=budget_s, late_ticks_fault=late_ticks_fault) for n in DEVICES}
 
-    def _guarded(self, name: str, fn, *args, errors: dict[str, str], late: list[str]):
+    def _guarded(self, name: str, fn, *args, errors: dict[str, str], late: list[str], alarms: list[str]):
         try:
             return self.ch[name].call(fn, *args)
         except DeviceLate:
             late.append(name)
         except DeviceAlarm as exc:
             errors[name] = f"{name} alarm: {exc}"
+            alarms.append(name)
         except Exception as exc:
             errors[name] = f"{name}: {type(exc).__name__}: {exc}"
         return None
@@ -152,11 +154,12 @@ class DeviceIO:
             c.tick += 1
         errors: dict[str, str] = {}
         late: list[str] = []
+        alarms: list[str] = []
         rig = self.rig
-        cables = self._guarded("actuators", rig.actuators.read, errors=errors, late=late)
-        slide = self._guarded("slide", rig.slide.state, errors=errors, late=late)
-        frame = self._guarded("camera", rig.camera.latest, errors=errors, late=late)
-        return DeviceReadings(cables, slide, frame, errors, tuple(late))
+        cables = self._guarded("actuators", rig.actuators.read, errors=errors, late=late, alarms=alarms)
+        slide = self._guarded("slide", rig.slide.state, errors=errors, late=late, alarms=alarms)
+        frame = self._guarded("camera", rig.camera.latest, errors=errors, late=late, alarms=alarms)
+        return DeviceReadings(cables, slide, frame, errors, tuple(late), tuple(alarms))
 
     def call(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:
         """A guarded write: returns the device's answer; DeviceLate / DeviceSilent / its error."""

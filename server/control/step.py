@@ -156,7 +156,7 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
         if r.slide is not None:
             self.slide_state = r.slide
         for name, why in r.errors.items():
-            if why.startswith(f"{name} alarm: "):  # DeviceIO: the device locked itself (reset, then home)
+            if name in r.alarms:  # the device locked itself (reset, then home)
                 self._fault(name, why)
             else:
                 self._fault("device", why, device=name)
