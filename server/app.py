@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -241,7 +242,6 @@ def _warm_imports() -> None:
 def _background_thread() -> None:
     """Executor threads (image decode, plan bookkeeping, endoscope capture): below the event
     loop that serves telemetry (best effort; Linux nice is per thread)."""
-    import os
     import threading
 
     try:
@@ -320,11 +320,16 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
         # not inside the first upload while telemetry is streaming.
         await asyncio.get_running_loop().run_in_executor(None, _warm_imports)
         await loop.start()
+        # the collector's pauses, measured: a stall record says how much of it was theirs
+        from vertip.server.gc_pauses import GcPauses
+
+        context.loop_lag.gc = GcPauses().install()
         context.loop_lag.start()
         try:
             yield
         finally:
             context.loop_lag.stop()
+            context.loop_lag.gc.uninstall()
             if context.continuous is not None:
                 context.continuous.end("the console is stopping")
             for rp in list(context.replays.values()):

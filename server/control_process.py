@@ -22,6 +22,7 @@ pump off, slide feed-hold, devices closed); a dead child puts the proxy into FAU
 from __future__ import annotations
 
 import collections
+import gc
 import os
 import pickle
 import threading
@@ -186,6 +187,13 @@ def child_main(config: ServerConfig, conn: Connection, beat: Any = None) -> None
     # kernel's RT throttling still bounds them.
     if config.control_rt_priority is not None:
         try_realtime(max(1, int(config.control_rt_priority) - 5))
+    from vertip.server.gc_pauses import GcPauses, SlackCollector, freeze_setup
+
+    loop.gc_stats = GcPauses().install().stats
+    if os.environ.get("VERTIP_GC_FREEZE", "1") != "0":  # 0: the automatic collector, for comparison
+        freeze_setup()
+        gc.disable()  # collections happen in the control thread's slack, not mid-tick in any thread
+        loop.slack_hook = SlackCollector()
     out = _Outbox(conn, stats=loop.loop_stats)
     stats_at = [0.0]
 

@@ -91,6 +91,10 @@ class ControlLoop(ControlStep):
         super().__init__(config, rig, pipeline, lease=lease, clock=clock)
         self.realtime = realtime  # may use real-time scheduling (the loop owns its process)
         self.scheduling = "default"
+        self.gc_stats: Callable[[], dict[str, Any]] | None = None  # the control process's collector pauses
+        # called with the seconds left to the next tick after each regular one (the control
+        # process collects garbage there: server/gc_pauses.SlackCollector)
+        self.slack_hook: Callable[[float], Any] | None = None
         self.io_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vertip-io")
         self.run_infos: dict[str, dict[str, Any]] = {}
         self._ended: list[RunState] = []
@@ -292,6 +296,8 @@ class ControlLoop(ControlStep):
                 return
             deadline += period
             self.next_tick_at = deadline
+            if self.slack_hook is not None:
+                self.slack_hook(deadline - self.clock())
 
     def _pace_tick(self, start: float) -> bool:
         """One paced tick and its telemetry; False once the event loop is gone (shutdown)."""
@@ -502,4 +508,5 @@ class ControlLoop(ControlStep):
             "urgent_ticks": self.urgent_ticks,
             "late_device_calls": {n: c.late_total for n, c in self.io.ch.items()},
             "scheduling": self.scheduling,
+            "gc": None if self.gc_stats is None else self.gc_stats(),
         }

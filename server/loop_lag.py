@@ -35,6 +35,7 @@ class LoopLag:
         self.max_ms = 0.0
         self.in_flight: collections.Counter[str] = collections.Counter()  # request paths being served
         self._task: asyncio.Task | None = None
+        self.gc: Any = None  # server/gc_pauses.GcPauses of this process, when installed
 
     def observe(self, due_s: float, woke_s: float) -> float:
         """Record a wake-up that was due at ``due_s`` and happened at ``woke_s``; returns the lag (ms)."""
@@ -43,7 +44,11 @@ class LoopLag:
         self.max_ms = max(self.max_ms, lag)
         if lag >= self.stall_ms:
             self.n_stalls += 1
-            self.stalls.append({"at_s": round(woke_s, 3), "lag_ms": round(lag, 1), "serving": sorted(self.in_flight)})
+            stall: dict[str, Any] = {"at_s": round(woke_s, 3), "lag_ms": round(lag, 1)}
+            stall["serving"] = sorted(self.in_flight)
+            if self.gc is not None:  # the collector's share of it
+                stall["gc_ms"] = self.gc.paused_ms_between(due_s - 0.001, woke_s + 0.001)
+            self.stalls.append(stall)
         return lag
 
     async def _run(self) -> None:
@@ -72,6 +77,7 @@ class LoopLag:
             "stall_ms": self.stall_ms,
             "stalls": self.n_stalls,
             "recent_stalls": list(self.stalls),
+            "gc": None if self.gc is None else self.gc.stats(),
         }
 
 

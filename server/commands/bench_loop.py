@@ -346,6 +346,7 @@ async def _bench_rate(
                         "tick_to_api_ms_p50",
                         "tick_to_api_ms_p99",
                         "scheduling",
+                        "gc",
                     )
                 },
                 "missed_ticks": st1["missed_ticks"] - st0["missed_ticks"],
