@@ -2,11 +2,41 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from typing import Any
+
 import cv2
 import numpy as np
 
-from .field import FieldState
+from vertip.core.errors import InvalidInputError
+
 from .monitor import BloodMonitor
+
+
+@dataclass(frozen=True)
+class TissueMap:
+    """The empty site's tissue elevation (a scan before the bleeding; the simulator's field has one)."""
+
+    floor_mm: np.ndarray
+    """(R, C) tissue height above the work plane (mm, toward the camera) per cell; row i at y, column j at x."""
+    origin_mm: tuple[float, float]
+    """(x, y) of the grid's corner in the RCM frame (mm)."""
+    cell_mm: float
+    """Cell side (mm)."""
+
+    def __post_init__(self) -> None:
+        f = np.asarray(self.floor_mm, float)
+        if f.ndim != 2 or min(f.shape) < 2 or not np.all(np.isfinite(f)):
+            raise InvalidInputError(f"tissue map floor_mm must be a finite (R>=2, C>=2) grid, got shape {f.shape}")
+        if not (math.isfinite(self.cell_mm) and self.cell_mm > 0):
+            raise InvalidInputError(f"tissue map cell_mm must be > 0, got {self.cell_mm!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TissueMap:
+        """From the console's ``{floor_mm, origin_mm, cell_mm}`` (server/sim_pool.py ``tissue_map``)."""
+        o = d["origin_mm"]
+        return cls(np.asarray(d["floor_mm"], float), (float(o[0]), float(o[1])), float(d["cell_mm"]))
 
 
 def spot_plan_xy(mask: np.ndarray, monitor: BloodMonitor) -> np.ndarray | None:
@@ -24,7 +54,7 @@ def pool_of(
     tissue_px: np.ndarray,
     monitor: BloodMonitor,
     target_xy: np.ndarray | None,
-    field: FieldState,
+    field: TissueMap,
 ) -> tuple[int, int] | None:
     """The lowest tissue cell of the measured pool under the target (or of the lowest pool)."""
     if mask is None or not mask.any():
