@@ -41,6 +41,8 @@ class LiveConfig:
     stall_s: float = 4.0  # live: a pool that has not shrunk by a fifth in this long is fed (a bleed) -> go upstream
     top_gain: float = 1.5  # live: the pump's share at a bleed, over the share that held the pool below it
     top_s: float = 3.0  # live: held at a bleed this long (its stream drains into the pool) -> drain the pool again
+    arrive_s: float = 0.5  # live: a dwell reached later than this (a rig's tip travels) starts its clock on arrival
+    rise_stall_s: float = 0.5  # live: travelling up to the lift height, risen no further in this long -> go across
 
 
 DEFAULT_LIVE_CONFIG = LiveConfig()

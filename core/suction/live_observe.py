@@ -127,9 +127,16 @@ def command(s: LiveStrategy, dt_s: float) -> tuple[np.ndarray | None, bool]:
     if isinstance(track, Dwell) and not on_xy and tip is not None:
         # on the way to a dwell: up first, then across, clear of the tissue along the way
         way = [tip[:2] + a * (xy - tip[:2]) for a in np.linspace(0.0, 1.0, 12)]
-        z = z0 - max(lift_elev, max(float(s.tissue[s.foot_cells(p)].max()) for p in way) + 1.5)
-        if tip[2] > z + 0.3:
-            xy = tip[:2].copy()
+        over_way = max(float(s.tissue[s.foot_cells(p)].max()) for p in way) + 1.5
+        z = z0 - max(lift_elev, over_way)
+        if tip[2] > z + 0.3 and tip[2] > z0 - over_way:  # not up yet, nor clear of the tissue on the way
+            if tip[2] < s.rise[0] - 0.05:  # still rising
+                s.rise = (float(tip[2]), t)
+            if t - s.rise[1] < cfg.rise_stall_s:
+                xy = tip[:2].copy()
+            # else: it rises no further (a rig's reach): across from as high as it goes
+        else:
+            s.rise = (math.inf, t)
     elif isinstance(track, Dwell) and track.top:  # at the floor where the blood runs
         z = floor_z
     elif sucking and s_now is not None:
@@ -140,8 +147,13 @@ def command(s: LiveStrategy, dt_s: float) -> tuple[np.ndarray | None, bool]:
         z = z0 - lift_elev
     if pump and tip is not None and abs(float(tip[2]) - z) > cfg.gate_z_mm:
         pump = False  # still coming down to its height (it lags): it would suck air
-    s.idle_s = 0.0 if pump or not sucking else s.idle_s + dt_s
+    if pump or not sucking:
+        s.idle_s = 0.0
+    elif on_xy or not isinstance(track, Dwell):  # (on the way to a dwell is not idle: a rig's tip travels)
+        s.idle_s += dt_s
     if isinstance(track, Dwell) and on_xy:
+        if track.ticks == 0 and t - track.t0_s > cfg.arrive_s:  # a long way there: its clock starts on arrival
+            track.t0_s = t
         track.ticks += 1
         track.on_ticks += int(pump)
     return np.r_[xy, z], bool(pump)

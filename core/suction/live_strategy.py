@@ -85,6 +85,7 @@ class LiveStrategy:
         self.pump, self.idle_s, self.left_mm2, self.deep_near = False, 0.0, 0.0, 0.0
         self.shallow_basins: set[int] = set()  # catchments left with only a film (not gone back to unless it bleeds)
         self.blood_near, self.last_pulse_s = False, -math.inf
+        self.rise = (math.inf, 0.0)  # travelling up to a dwell: the highest tip z yet (mm) and when (s)
         self.t = 0.0
         self.tip: np.ndarray | None = None
         self.frame_rgb: np.ndarray = np.zeros((mon.frame_size[1], mon.frame_size[0], 3), np.uint8)  # the last observed
