@@ -327,6 +327,8 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
             context.loop_lag.stop()
             if context.continuous is not None:
                 context.continuous.end("the console is stopping")
+            if context.live_suction is not None:
+                context.live_suction.end("the console is stopping")
             for rp in list(context.replays.values()):
                 rp.control("stop")
             await loop.stop()

@@ -34,6 +34,7 @@ class AppContext:
     status_cache: tuple | None = None
     loop_lag: Any = None  # server/loop_lag.py: how late this process's event loop runs (telemetry fan-out)
     continuous: Any = None  # server/suction_continuous.py: the current (or last) continuous suction session
+    live_suction: Any = None  # server/suction_live.py: the current (or last) live suction session
 
 
 # Dependencies are async on purpose: FastAPI runs sync ones in its threadpool, one thread hop

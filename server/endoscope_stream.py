@@ -49,6 +49,7 @@ class EndoscopeHub:
         self.meta: dict[str, Any] = {}
         self.raw: tuple[np.ndarray, float] | None = None
         self.measurement = None
+        self.measured_rgb: np.ndarray | None = None  # the frame ``measurement`` was made on
         self.monitor: Any = None  # a BloodMonitor once the first frame gives the size
         self.homography = None
         self.plan: dict[str, Any] | None = None
@@ -101,7 +102,12 @@ class EndoscopeHub:
         with self.lock:
             if self.monitor is not None:
                 self.monitor.reset()
-            self.measurement = None
+            self.measurement, self.measured_rgb = None, None
+
+    def measured(self) -> tuple[Any, np.ndarray | None]:
+        """The newest blood measurement and the RGB frame it was made on (None, None before one)."""
+        with self.lock:
+            return self.measurement, self.measured_rgb
 
     def watch_run(self, run_id: str, plan_d: dict[str, Any]) -> None:
         """Overlay this plan and measure relative to the blood at the run's start."""
@@ -206,7 +212,7 @@ class EndoscopeHub:
                         tip = snap.get("tip_mm")
                         m = self.monitor.update(raw[0], raw[1], tip_mm=None if tip is None else tip[:2])
                         with self.lock:
-                            self.measurement = m
+                            self.measurement, self.measured_rgb = m, raw[0]
                         self._deliver(m)
                         self._sample(m, snap)
                         self._propose(m)

@@ -145,7 +145,17 @@ class SuctionStartRequest(Strict):
     """Body of POST /api/suction/start: the plan, optional flow/depth/speed overrides (a change re-plans), the
     cleared fraction to stop at, and whether to re-plan and go on until the field is clear (``continuous``)."""
 
-    plan_id: str = Field(..., max_length=40)
+    plan_id: str | None = Field(None, max_length=40, description="the plan to follow (strategy 'path' only)")
+    strategy: Literal["path", "live"] | None = Field(
+        None,
+        description="'path': follow the plan's path with its level schedule (needs plan_id); 'live': drain each "
+        "measured pool from its lowest point on the site's tissue map, re-deciding on every endoscope measurement, "
+        "until the field is measured clear or t_max_s (no plan_id; needs a tissue map, the simulator's field has "
+        "one). Default: 'path' with a plan_id, else 'live'",
+    )
+    t_max_s: float = Field(
+        120.0, strict=True, ge=5.0, le=1800.0, description="strategy 'live' only: the run's time limit (s)"
+    )
     # None = as planned; a different value re-plans the level following before starting
     flow_ml_min: Flow | None = None
     depth_mm: Depth | None = None
@@ -162,7 +172,8 @@ class SuctionStartRequest(Strict):
         "frame, re-plans from the measured blood (same flow, depth, speed, stop_when_cleared) and starts the next run "
         "on its own, until the field is measured clear, max_replans is reached, or the operator aborts, pauses or "
         "loses the lease (any of which ends the mode for good). Each re-plan is a 'replan' event in the recording "
-        "of the run it starts",
+        "of the run it starts. With strategy 'live': keep watching (and draining new bleeding) after the field is "
+        "measured clear, until t_max_s",
     )
     max_replans: int = Field(
         20, strict=True, ge=1, le=100, description="continuous only: the most re-plans (runs after the first) it makes"

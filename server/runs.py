@@ -104,6 +104,9 @@ class RunState:
     measured: list[list[np.ndarray]] = field(default_factory=list)
     theta: list[list[float]] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    live_ref_mm: np.ndarray | None = None  # a live suction run's reference (server/control/live_run.py)
+    live_event_n: int = 0  # the last strategy decision recorded
+    live_held: bool = False  # held for want of a fresh target
 
     @property
     def progress(self) -> float:

@@ -54,6 +54,8 @@ class SimField:
         with self.lock:
             self.scene, self.field, self.renderer = scene, field, renderer
             self._t_last: float | None = None
+            self.grade = {"pump_on_s": 0.0, "immersed_s": 0.0, "air_exposure_s": 0.0, "contacts": 0, "contact_s": 0.0}
+            self._touching: bool | None = None  # a contact already there at the reset is not counted (its time is)
         return self.truth()
 
     def truth(self) -> dict[str, Any]:
@@ -68,6 +70,9 @@ class SimField:
             "inflow_ml": round(f.inflow_mm3 / 1000, 4),
             "removed_ml": round(f.removed_mm3 / 1000, 4),
             "removed_fraction": round(f.removed_fraction, 4),
+            # since the reset, from the true tip: pump-on time with the opening under the surface and
+            # above the tissue (immersed_s), in the air, and the times (and time) it was on the tissue
+            "grading": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in self.grade.items()},
             "sources": [
                 {"x_mm": s.x_mm, "y_mm": s.y_mm, "rate_ml_min": s.rate_ml_min, "pulse_hz": s.pulse_hz}
                 for s in f.sources
@@ -120,6 +125,19 @@ class SimField:
         with self.lock:
             if self.field is field:  # a reset meanwhile wins
                 self.field = new
+                self._grade(min(now_s - t_last, 0.25), new)
+
+    def _grade(self, dt_s: float, f: Any) -> None:
+        """Ground truth for grading only (never read by control): immersion, air, tissue contacts."""
+        g = self.grade
+        touching = bool(f.last_clearance_mm <= 0.0)
+        g["contacts"] += int(touching and self._touching is False)
+        g["contact_s"] += dt_s * touching
+        self._touching = touching
+        if self._pump:
+            g["pump_on_s"] += dt_s
+            g["immersed_s"] += dt_s * bool(f.last_immersion_mm > 0 and f.last_clearance_mm > 0)
+            g["air_exposure_s"] += dt_s * (not f.last_immersion_mm > 0)
 
     def _busy(self) -> bool:
         """A still field with no pump and no bleeding needs no stepping (spares the GIL for the

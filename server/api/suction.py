@@ -391,12 +391,21 @@ async def start(request: Request, body: SuctionStartRequest, c: AppContext = Dep
     from vertip.server.suction_adapter import make_suction_spec, needs_replan
     from vertip.server.suction_continuous import end_continuous, start_continuous
 
-    s = store(c)
-    plan_d = s.plan(body.plan_id)
     rig = getattr(c.loop, "rig", None)
     has_endoscope = rig is not None and (
         getattr(rig, "has_endoscope", None) or getattr(rig, "endoscope", None) is not None
     )
+    strategy = body.strategy or ("path" if body.plan_id is not None else "live")
+    if strategy == "live":
+        from vertip.server.api.suction_live import start_live
+
+        return await start_live(c, body, client_id, has_endoscope=bool(has_endoscope))
+    if body.plan_id is None:
+        raise field_error(
+            "strategy 'path' follows a plan: give plan_id (POST /api/suction/plan), or use strategy 'live'", "plan_id"
+        )
+    s = store(c)
+    plan_d = s.plan(body.plan_id)
     watched = s.image(plan_d["image_id"])["source"] == "endoscope" and has_endoscope
     if body.continuous and not watched:
         raise field_error(

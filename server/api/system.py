@@ -13,6 +13,7 @@ from vertip.server.models import AbortRequest, ControlRequest, Empty, JogRequest
 from vertip.server.recording import dumps, software_version
 from vertip.server.states import Request as Req
 from vertip.server.suction_continuous import continuous_status, end_continuous
+from vertip.server.suction_live import live_status
 
 public = APIRouter(tags=["system"])
 router = APIRouter(prefix="/api", tags=["system"], dependencies=[Depends(require_token)])
@@ -36,6 +37,7 @@ def full_status(c: AppContext, snap: dict | None = None) -> dict:
     snap["viser_url"] = c.viser_url
     snap["events"] = list(c.loop.events)[-20:]
     snap["suction_continuous"] = continuous_status(c)
+    snap["suction_live"] = live_status(c)
     return snap
 
 

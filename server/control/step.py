@@ -1,7 +1,8 @@
 """One control tick, top to bottom: ``ControlStep.step(now_s) -> TickRecord``.
 
 read each device (guarded, budgeted) -> track -> estimate -> supervise (health, dead-man, the
-requests in arrival order) -> reference of the one active motion -> control -> clamp once
+requests in arrival order) -> reference of the one active motion (a live suction run's: the
+strategy's newest fresh target, server/control/live_run.py) -> control -> clamp once
 (``guard``) -> write -> record. No threads are started here and the clock is injected: the
 console's loop, ``vertip bench`` and the tests all drive this same step.
 """
@@ -21,7 +22,8 @@ from vertip.core.types import Command
 from vertip.server.config import ServerConfig
 from vertip.server.control.devices import DeviceIO, DeviceLate, DeviceReadings
 from vertip.server.control.health import HealthMixin
-from vertip.server.control.inputs import BloodInput, accept
+from vertip.server.control.inputs import BloodInput, TargetInput, accept, accept_target
+from vertip.server.control.live_run import advance_live, live_events
 from vertip.server.control.motion import Homing, Jog, Settle, advance_run, next_trial, trial_over
 from vertip.server.control.posture import PostureMixin
 from vertip.server.control.records import EventRecord, RunTag, TickRecord, vec3
@@ -76,6 +78,7 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
         self.reading = None
         self.slide_state = None
         self.blood_input: BloodInput | None = None  # newest measured blood (any thread sets it: submit_input)
+        self.target_input: TargetInput | None = None  # newest live suction target (likewise)
         self.run_started_s: float | None = None  # loop clock at the active run's start (inputs older are ignored)
         self.tick_n = 0
         self.extra_tick = False  # this tick is off the schedule (an abort's): it has no period
@@ -102,11 +105,14 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
         """The supervisor's state now."""
         return self.sup.state
 
-    def submit_input(self, m: BloodInput) -> None:
-        """Any thread: the newest blood measurement; the next tick of its run reads it."""
-        if not isinstance(m, BloodInput):
-            raise TypeError(f"submit_input takes a BloodInput, got {type(m).__name__}")
-        self.blood_input = m  # one reference assignment: atomic, no lock needed
+    def submit_input(self, m: BloodInput | TargetInput) -> None:
+        """Any thread: the newest blood measurement or live target; the next tick of its run reads it."""
+        if isinstance(m, BloodInput):
+            self.blood_input = m  # one reference assignment: atomic, no lock needed
+        elif isinstance(m, TargetInput):
+            self.target_input = m
+        else:
+            raise TypeError(f"submit_input takes a BloodInput or a TargetInput, got {type(m).__name__}")
 
     @property
     def jog(self) -> Jog | None:
@@ -218,7 +224,16 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
 
     def _run_step(self, now: float, dt: float):
         run = cast(RunState, self.run)  # RUNNING: a run is active
-        rt = advance_run(run, dt, approach_speed_mm_s=self.cfg.approach_speed_mm_s, settle_s=self.cfg.run_settle_s)
+        live = run.spec.meta.get("live")
+        target = None if live is None else accept_target(self.target_input, run.run_id, self.run_started_s, now)
+        if live is None:
+            rt = advance_run(run, dt, approach_speed_mm_s=self.cfg.approach_speed_mm_s, settle_s=self.cfg.run_settle_s)
+        else:  # the live strategy's newest target, at no more than its speed and the jog limit
+            speed = min(float(live["speed_mm_s"]), self.cfg.jog_speed_max_mm_s)
+            kw = dict(approach_speed_mm_s=self.cfg.approach_speed_mm_s, settle_s=self.cfg.run_settle_s)
+            rt = advance_live(run, target, dt, speed_mm_s=speed, **kw)
+            for level, kind, message in live_events(run, target, run.phase == "track"):
+                self._event(level, kind, message)
         self._set_pump(bool(rt.pump_on))
         out = self._control(rt.ref_mm, rt.vel_mm_s, now, dt)
         if self.run is None:  # faulted inside control
@@ -236,7 +251,10 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
                 measured_area_mm2=round(blood.area_mm2, 1),
                 measured_t_s=round(blood.t_s - self.t0, 3),
             )
-        if cleared is not None and removed is not None and rt.sample and removed >= cleared:
+        if target is not None and target.clear and rt.sample:
+            self._end_run("done", f"field measured clear by the live strategy at {run.t_run_s:.1f} s")
+            self.sup.transition(R.FINISH)
+        elif cleared is not None and removed is not None and rt.sample and removed >= cleared:
             self._end_run(
                 "done",
                 f"region clear: {100 * removed:.1f} % of the blood removed "
