@@ -102,3 +102,22 @@ def test_before_the_first_frame_it_holds_the_tip_with_the_pump_off():
     tip = np.array([1.0, 2.0, Z - 10.0])
     cmd = s.command(0.0, tip, 0.05)
     assert not cmd.pump_on and np.allclose(cmd.target_mm, tip)
+
+
+def test_once_clear_a_film_gathering_again_is_not_bleeding_again_deep_blood_is():
+    """Cleared in continuous mode: a film (seen, not deep) does not restart the drain (on the
+    console it flapped clear <-> drain hundreds of times on one); deep blood does."""
+    field = bowl_field()
+    s, mon, rgb = strategy_on(field, continuous=True)
+    rnd = FieldRenderer(field, HOM, SIZE)
+    mon.update(rgb, 0.0)  # the reference
+    dry = rnd.render(np.zeros_like(field.depth_mm), None)
+    s.observe(mon.update(dry, 0.4), dry, 0.4, None)
+    assert s.cleared and not s.done
+    film = rnd.render(np.where(field.depth_mm > 0, 0.15, 0.0), None)
+    m = mon.update(film, 0.8)
+    assert m.area_mm2 > 100.0 and float(mon.px_area_mm2[m.opaque].sum()) < 20.0  # seen, not deep
+    s.observe(m, film, 0.8, None)
+    assert s.cleared and s.events[-1]["kind"] == "clear"
+    s.observe(mon.update(rgb, 1.2), rgb, 1.2, None)
+    assert not s.cleared and s.events[-1]["kind"] == "drain" and "bleeding again" in s.events[-1]["message"]

@@ -43,6 +43,7 @@ class LiveConfig:
     top_s: float = 3.0  # live: held at a bleed this long (its stream drains into the pool) -> drain the pool again
     arrive_s: float = 0.5  # live: a dwell reached later than this (a rig's tip travels) starts its clock on arrival
     rise_stall_s: float = 0.5  # live: travelling up to the lift height, risen no further in this long -> go across
+    rebleed_deep_mm2: float = 20.0  # live: cleared, bleeding again needs this much deep (opaque) blood measured
 
 
 DEFAULT_LIVE_CONFIG = LiveConfig()

@@ -30,7 +30,11 @@ def observe(s: LiveStrategy, m: BloodMeasurement) -> None:
     track = s.track
     if pool_mm2 < cfg.pool_min_mm2 and not s.cleared:
         s._clear(pool_mm2, f"measured blood {pool_mm2:.0f} mm^2 ({100 * m.remaining_fraction:.1f}% of the start)")
-    elif s.cleared and pool_mm2 > max(cfg.pool_min_mm2, 1.5 * s.left_mm2 + 20.0):
+    elif (
+        s.cleared
+        and pool_mm2 > max(cfg.pool_min_mm2, 1.5 * s.left_mm2 + 20.0)
+        and area_mm2(mon, m.opaque) >= cfg.rebleed_deep_mm2  # new blood is deep: a film gathering again is not
+    ):
         s.cleared, s.done = False, False
         s.shallow_basins.clear()
         s.replan(f"bleeding again ({pool_mm2:.0f} mm^2 of pool)", m)
