@@ -106,14 +106,9 @@ class _Paper:
                 frame_rgb,
                 region=self.monitor.full_mask(m),
                 homography=self.hom,
-                flow_ml_min=cfg.flow_ml_min,
-                depth_mm=cfg.depth_mm,
-                floor_margin_mm=cfg.floor_margin_mm,
-                initial_height_mm=cfg.assumed_height_mm,
                 stay_in_blood=False,
                 work_plane_z_mm=self.z0 - float(under.mean() if len(under) else 0.0),
-                footprint_mm=cfg.footprint_mm,
-                max_tip_speed_mm_s=cfg.max_tip_speed_mm_s,
+                **cfg.plan_kwargs(),
             )
         except InvalidInputError as exc:
             xy = spot_plan_xy(m.mask, self.monitor)

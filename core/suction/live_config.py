@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,18 @@ class LiveConfig:
     arrive_s: float = 0.5  # live: a dwell reached later than this (a rig's tip travels) starts its clock on arrival
     rise_stall_s: float = 0.5  # live: travelling up to the lift height, risen no further in this long -> go across
     rebleed_deep_mm2: float = 20.0  # live: cleared, bleeding again needs this much deep (opaque) blood measured
+
+    def plan_kwargs(self) -> dict[str, Any]:
+        """The planner's settings these give (``plan_suction`` keywords): the paper's single pass
+        and the live re-plans plan with the same flow, depth, margins and speed."""
+        return {
+            "flow_ml_min": self.flow_ml_min,
+            "depth_mm": self.depth_mm,
+            "floor_margin_mm": self.floor_margin_mm,
+            "initial_height_mm": self.assumed_height_mm,
+            "footprint_mm": self.footprint_mm,
+            "max_tip_speed_mm_s": self.max_tip_speed_mm_s,
+        }
 
 
 DEFAULT_LIVE_CONFIG = LiveConfig()

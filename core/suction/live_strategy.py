@@ -157,14 +157,9 @@ class LiveStrategy:
                 self.frame_rgb,
                 region=mask,
                 homography=self.hom,
-                flow_ml_min=cfg.flow_ml_min,
-                depth_mm=cfg.depth_mm,
-                floor_margin_mm=cfg.floor_margin_mm,
-                initial_height_mm=cfg.assumed_height_mm,
                 stay_in_blood=True,
                 work_plane_z_mm=self.z0,
-                footprint_mm=cfg.footprint_mm,
-                max_tip_speed_mm_s=cfg.max_tip_speed_mm_s,
+                **cfg.plan_kwargs(),
             )
         except InvalidInputError as exc:
             xy = spot_plan_xy(m.mask if region is None else small_mask(region, mon), mon)

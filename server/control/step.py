@@ -225,10 +225,11 @@ class ControlStep(HealthMixin, RequestsMixin, RecoveryMixin, PostureMixin):
     def _run_step(self, now: float, dt: float):
         run = cast(RunState, self.run)  # RUNNING: a run is active
         live = run.spec.meta.get("live")
-        target = None if live is None else accept_target(self.target_input, run.run_id, self.run_started_s, now)
+        target = None
         if live is None:
             rt = advance_run(run, dt, approach_speed_mm_s=self.cfg.approach_speed_mm_s, settle_s=self.cfg.run_settle_s)
         else:  # the live strategy's newest target, at no more than its speed and the jog limit
+            target = accept_target(self.target_input, run.run_id, self.run_started_s, now)
             speed = min(float(live["speed_mm_s"]), self.cfg.jog_speed_max_mm_s)
             kw = dict(approach_speed_mm_s=self.cfg.approach_speed_mm_s, settle_s=self.cfg.run_settle_s)
             rt = advance_live(run, target, dt, speed_mm_s=speed, **kw)
