@@ -52,15 +52,18 @@ class EstimatorConfig:
 
 
 class _Track:
+    """One marker's filter in plain floats (3-lists): numpy's per-call cost on (3,) vectors was
+    most of the estimator's time in the 100 Hz tick."""
+
     __slots__ = ("p", "v", "pxx", "pxv", "pvv", "t", "seen_t", "residual")
 
     def __init__(self) -> None:
-        self.p: np.ndarray | None = None  # (3,) mm, RCM frame; None until the first measurement
-        self.v = np.zeros(3)  # mm/s
+        self.p: list[float] | None = None  # mm, RCM frame; None until the first measurement
+        self.v = [0.0, 0.0, 0.0]  # mm/s
         self.pxx, self.pxv, self.pvv = 1e4, 0.0, 1e4
         self.t: float | None = None  # filter time (s) of p and v
         self.seen_t: float | None = None  # last real (not pseudo) measurement (s)
-        self.residual: np.ndarray | None = None  # low-passed p - model (mm)
+        self.residual: list[float] | None = None  # low-passed p - model (mm)
 
     def predict(self, t: float, q: float) -> None:
         if self.p is None or self.t is None:
@@ -68,20 +71,20 @@ class _Track:
         dt = t - self.t
         if dt <= 0:
             return
-        self.p = self.p + self.v * dt
+        self.p = [p + v * dt for p, v in zip(self.p, self.v, strict=True)]
         pxx = self.pxx + 2 * dt * self.pxv + dt * dt * self.pvv + q * dt**4 / 4
         pxv = self.pxv + dt * self.pvv + q * dt**3 / 2
         pvv = self.pvv + q * dt * dt
         self.pxx, self.pxv, self.pvv, self.t = pxx, pxv, pvv, t
 
-    def correct(self, z: np.ndarray, r: float) -> None:
+    def correct(self, z: list[float], r: float) -> None:
         if self.p is None:
             raise RuntimeError("correct on a track that has no measurement yet")
         s = self.pxx + r
         kx, kv = self.pxx / s, self.pxv / s
-        innov = z - self.p
-        self.p = self.p + kx * innov
-        self.v = self.v + kv * innov
+        innov = [zi - p for zi, p in zip(z, self.p, strict=True)]
+        self.p = [p + kx * i for p, i in zip(self.p, innov, strict=True)]
+        self.v = [v + kv * i for v, i in zip(self.v, innov, strict=True)]
         self.pxx, self.pxv, self.pvv = (1 - kx) * self.pxx, (1 - kx) * self.pxv, self.pvv - kv * self.pxv
 
 
@@ -112,7 +115,7 @@ class TipEstimator:
         for m, p in pts.items():
             if m in self._tracks:
                 tr = self._tracks[m]
-                tr.p, tr.t, tr.seen_t = np.asarray(p, float).copy(), t0, t0
+                tr.p, tr.t, tr.seen_t = np.asarray(p, float).reshape(3).tolist(), t0, t0
                 tr.pxx, tr.pxv, tr.pvv = self.config.meas_sigma_mm**2, 0.0, 100.0
 
     # ---- helpers ------------------------------------------------------------------------
@@ -132,31 +135,29 @@ class TipEstimator:
         return c.frame_velocity_sigma_mm_s / min(max(dt, FRAME_DT_MIN_S), FRAME_DT_MAX_S)
 
     @staticmethod
-    def _finite_points(meas: Measurement | None) -> dict[str, np.ndarray]:
+    def _finite_points(meas: Measurement | None) -> dict[str, list[float]]:
         if meas is None:
             return {}
         out = {}
         for k, v in meas.points_mm.items():
             a = np.asarray(v, float)
-            if a.shape == (3,) and np.all(np.isfinite(a)):
-                out[k] = a
+            if a.shape == (3,):
+                xyz = a.tolist()
+                if all(map(math.isfinite, xyz)):
+                    out[k] = xyz
         return out
 
-    def _pseudo(self, pts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _pseudo(self, pts: dict[str, list[float]]) -> dict[str, list[float]]:
         """Complete the nozzle triple seg2_tip - tip_marker_1 - tip_marker_2 from any two."""
         o1, o2 = self.geometry.markers.nozzle_offsets_mm
         s, m1, m2 = pts.get("seg2_tip"), pts.get("tip_marker_1"), pts.get("tip_marker_2")
-        out = {}
         if s is None and m1 is not None and m2 is not None:
-            d = (m2 - m1) / max(np.linalg.norm(m2 - m1), 1e-9)
-            out["seg2_tip"] = m1 - o1 * d
-        elif m1 is None and s is not None and m2 is not None:
-            d = (m2 - s) / max(np.linalg.norm(m2 - s), 1e-9)
-            out["tip_marker_1"] = s + o1 * d
-        elif m2 is None and s is not None and m1 is not None:
-            d = (m1 - s) / max(np.linalg.norm(m1 - s), 1e-9)
-            out["tip_marker_2"] = s + o2 * d
-        return out
+            return {"seg2_tip": _along(m1, m2, -o1)}
+        if m1 is None and s is not None and m2 is not None:
+            return {"tip_marker_1": _along(s, m2, o1)}
+        if m2 is None and s is not None and m1 is not None:
+            return {"tip_marker_2": _along(s, m1, o2)}
+        return {}
 
     # ---- public -------------------------------------------------------------------------
     def update(
@@ -182,29 +183,33 @@ class TipEstimator:
             if z is None:
                 continue
             if tr.p is None or tr.t is None:
-                tr.p, tr.v, tr.t = z.copy(), np.zeros(3), t_meas
+                tr.p, tr.v, tr.t = list(z), [0.0, 0.0, 0.0], t_meas
                 tr.pxx, tr.pxv, tr.pvv = r, 0.0, 1e4
             else:
                 if t_meas < tr.t:  # out-of-order frame: ignore
                     continue
                 tr.predict(t_meas, q)
                 tracking = tr.seen_t is not None and t_meas - tr.seen_t < 0.2
-                if tracking and np.linalg.norm(z - tr.p) > c.gate_mm + 4 * math.sqrt(tr.pxx + r):
+                gap = math.hypot(z[0] - tr.p[0], z[1] - tr.p[1], z[2] - tr.p[2])
+                if tracking and gap > c.gate_mm + 4 * math.sqrt(tr.pxx + r):
                     self.rejected += 1
                     continue
                 tr.correct(z, r)
             if real:
                 tr.seen_t = t_meas
             if model_points_mm is not None and name in model_points_mm:
-                res = tr.p - np.asarray(model_points_mm[name], float)
-                tr.residual = res if tr.residual is None else tr.residual + c.residual_alpha * (res - tr.residual)
+                mp = np.asarray(model_points_mm[name], float).tolist()
+                res = [p - m for p, m in zip(tr.p, mp, strict=True)]
+                old, a = tr.residual, c.residual_alpha
+                tr.residual = res if old is None else [o + a * (x - o) for o, x in zip(old, res, strict=True)]
         return self._output(now_s, model_points_mm)
 
     def _output(self, now_s: float, model: dict[str, np.ndarray] | None) -> TipState:
         c = self.config
-        est: dict[str, np.ndarray] = {}
-        vel: dict[str, np.ndarray] = {}
+        est: dict[str, list[float]] = {}
+        vel: dict[str, list[float]] = {}
         ages: dict[str, float] = {}
+        tau = c.velocity_decay_s
         for name, tr in self._tracks.items():
             if tr.p is None or tr.t is None:  # set together by the first measurement
                 ages[name] = math.inf
@@ -212,26 +217,27 @@ class TipEstimator:
             age = now_s - tr.seen_t if tr.seen_t is not None else math.inf
             ages[name] = max(0.0, age)
             dt = max(0.0, now_s - tr.t)
+            p, v = tr.p, tr.v
             if model is not None and name in model and tr.residual is not None and age > 0.15:
-                est[name] = np.asarray(model[name], float) + tr.residual
-                vel[name] = tr.v * math.exp(-age / c.velocity_decay_s)
-            else:
-                tau = c.velocity_decay_s
-                if age < 0.1:  # normal latency compensation
-                    est[name], vel[name] = tr.p + tr.v * dt, tr.v.copy()
-                else:  # coasting: the velocity decays, so the position converges
-                    est[name] = tr.p + tr.v * tau * (1.0 - math.exp(-dt / tau))
-                    vel[name] = tr.v * math.exp(-dt / tau)
+                est[name] = [m + r for m, r in zip(np.asarray(model[name], float).tolist(), tr.residual, strict=True)]
+                f = math.exp(-age / tau)
+                vel[name] = [x * f for x in v]
+            elif age < 0.1:  # normal latency compensation
+                est[name], vel[name] = [pi + vi * dt for pi, vi in zip(p, v, strict=True)], list(v)
+            else:  # coasting: the velocity decays, so the position converges
+                g, f = tau * (1.0 - math.exp(-dt / tau)), math.exp(-dt / tau)
+                est[name], vel[name] = [pi + vi * g for pi, vi in zip(p, v, strict=True)], [x * f for x in v]
         n = self.geometry.n_segments
         seg_names = ("seg1_tip", "seg2_tip")[:n]
-        tips = np.array([est.get(m, np.full(3, np.nan)) for m in seg_names])
-        vels = np.array([vel.get(m, np.zeros(3)) for m in seg_names])
+        nan3, zero3 = [math.nan] * 3, [0.0] * 3
+        tips = np.array([est.get(m, nan3) for m in seg_names])
+        vels = np.array([vel.get(m, zero3) for m in seg_names])
         direction = None
         if "tip_marker_1" in est and "tip_marker_2" in est:
             direction = self._nozzle_direction(est)
             if direction is not None:  # Θ of the fitted nozzle axis: the markers' Θ with less noise
                 self._last_theta = tip_angle_from_markers_deg(np.zeros(3), direction)
-        valid = all(self._tracks[m].p is not None for m in self.markers) and bool(np.all(np.isfinite(tips)))
+        valid = all(self._tracks[m].p is not None for m in self.markers) and bool(np.isfinite(tips).all())
         if not valid:
             tips = np.nan_to_num(tips, nan=0.0)
         return TipState(
@@ -245,20 +251,28 @@ class TipEstimator:
             frame_dt_s=self.frame_dt_s,
         )
 
-    def _nozzle_direction(self, est: dict[str, np.ndarray]) -> np.ndarray | None:
+    def _nozzle_direction(self, est: dict[str, list[float]]) -> np.ndarray | None:
         """Unit nozzle axis: least-squares line through seg2_tip, tip_marker_1 and tip_marker_2 at
         their known offsets 0, o1, o2 along it (the rigid nozzle of bridging rule 1). The lever of
         the three (their offsets' spread) is 1.7x that of the two blue markers alone, so the
         direction's noise is ~0.6x; without seg2_tip it is the two-marker direction."""
         o1, o2 = self.geometry.markers.nozzle_offsets_mm
+        offs = {"seg2_tip": 0.0, "tip_marker_1": o1, "tip_marker_2": o2}
         names = ("seg2_tip", "tip_marker_1", "tip_marker_2") if "seg2_tip" in est else ("tip_marker_1", "tip_marker_2")
-        offs = np.array([{"seg2_tip": 0.0, "tip_marker_1": o1, "tip_marker_2": o2}[m] for m in names])
-        pts = np.array([est[m] for m in names])
-        w = offs - offs.mean()
-        d = w @ (pts - pts.mean(axis=0))  # the slope of the fit (times sum w^2)
-        nd = float(np.linalg.norm(d))
-        return d / nd if nd > 1e-6 and np.all(np.isfinite(d)) else None
+        w_mean = sum(offs[m] for m in names) / len(names)
+        p_mean = [sum(est[m][i] for m in names) / len(names) for i in range(3)]
+        # the slope of the fit (times sum w^2)
+        d = [sum((offs[m] - w_mean) * (est[m][i] - p_mean[i]) for m in names) for i in range(3)]
+        nd = math.hypot(*d)
+        return np.array(d) / nd if nd > 1e-6 and all(map(math.isfinite, d)) else None
 
     def markers_mm(self) -> dict[str, np.ndarray]:
         """Last filtered position of every marker (at its own filter time)."""
-        return {m: tr.p.copy() for m, tr in self._tracks.items() if tr.p is not None}
+        return {m: np.array(tr.p) for m, tr in self._tracks.items() if tr.p is not None}
+
+
+def _along(a: list[float], b: list[float], offset: float) -> list[float]:
+    """The point ``offset`` mm from ``a`` along the unit direction a -> b."""
+    d = [y - x for x, y in zip(a, b, strict=True)]
+    n = max(math.hypot(*d), 1e-9)
+    return [x + offset * di / n for x, di in zip(a, d, strict=True)]

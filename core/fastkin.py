@@ -56,7 +56,8 @@ class TwoSegmentFK:
 
     def tips_and_tangent(self, u: ArrayLike, h_mm: float) -> tuple[tuple[float, float, float], ...]:
         """Segment-1 tip, segment-2 tip (mm, RCM frame) and the unit tip tangent for ``u`` and ``h_mm``."""
-        a1, b1, a2, b2 = (float(x) for x in np.asarray(u, float))
+        v = u if isinstance(u, list) else np.asarray(u, float).tolist()  # the tick passes lists of floats
+        a1, b1, a2, b2 = (float(x) for x in v)
         if not all(map(math.isfinite, (a1, b1, a2, b2, h_mm))):
             raise InvalidInputError("u/h contains NaN or infinity")  # as forward() does
         cp, sp, ct, st, rad, ax = self._segment(a1, b1, self._l1)

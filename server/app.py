@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from fastapi import FastAPI
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -233,10 +234,15 @@ def make_rig(config: ServerConfig):
     )
 
 
-def _warm_imports() -> None:
+def _warm_imports(geometry: Any) -> None:
     import vertip.core.suction
     import vertip.core.suction.image
     import vertip.server.suction_adapter  # noqa: F401
+    from vertip.core.ik import ik_vertical
+
+    # the verticalised IK's first call imports numpy.polynomial and fits its seed (~0.2 s holding
+    # the GIL): inside the first run request it stalled every viewer's telemetry by ~90 ms
+    ik_vertical(geometry, np.zeros((1, 3)) + (0.0, 0.0, geometry.work_plane_z_mm), project=True)
 
 
 def _background_thread() -> None:
@@ -318,7 +324,7 @@ def create_app(config: ServerConfig, *, rig: Any = None, pipeline: Pipeline | No
                 pass
         # The suction stack (scipy...) takes ~1.5 s of GIL-heavy imports: pay it before serving,
         # not inside the first upload while telemetry is streaming.
-        await asyncio.get_running_loop().run_in_executor(None, _warm_imports)
+        await asyncio.get_running_loop().run_in_executor(None, _warm_imports, config.geometry)
         await loop.start()
         # the collector's pauses, measured: a stall record says how much of it was theirs
         from vertip.server.gc_pauses import GcPauses

@@ -5,6 +5,8 @@ Pure bookkeeping used by the control loop; the loop owns the only mutable instan
 
 from __future__ import annotations
 
+import bisect
+import functools
 import itertools
 from dataclasses import dataclass, field
 from typing import Any
@@ -64,23 +66,32 @@ class RunSpec:
             **self.meta,
         }
 
+    @functools.cached_property
+    def _nodes(self) -> tuple[list[float], list[list[float]]]:
+        """Times and points as plain floats: the tick samples the run 100 times a second, and
+        bisect on a list costs a tenth of numpy's searchsorted plus clip on scalars."""
+        return np.asarray(self.t_s, float).tolist(), np.asarray(self.points_mm, float).tolist()
+
     def pump_at(self, t_run_s: float) -> bool:
         """Whether the pump runs at ``t_run_s`` (always ``pump`` without a schedule)."""
         if not self.pump or self.pump_schedule is None:
             return self.pump
-        i = int(np.clip(np.searchsorted(self.t_s, t_run_s, side="right"), 1, len(self.t_s) - 1))
+        t = self._nodes[0]
+        i = min(max(bisect.bisect_right(t, t_run_s), 1), len(t) - 1)
         return bool(self.pump_schedule[i])
 
     def sample(self, t_run_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference position and velocity (mm, mm/s) at time ``t_run_s`` (linear interpolation)."""
-        t, p = self.t_s, self.points_mm
-        tc = float(np.clip(t_run_s, t[0], t[-1]))
+        t, p = self._nodes
+        tc = min(max(float(t_run_s), t[0]), t[-1])
         # + 1 ns: a run clock summed tick by tick lands a hair before a node; without it the node's
         # velocity would be the previous segment's (a one-tick lag of the feed-forward)
-        i = int(np.clip(np.searchsorted(t, tc + 1e-9, side="right") - 1, 0, len(t) - 2))
-        a = (tc - t[i]) / (t[i + 1] - t[i])
-        pos = p[i] + a * (p[i + 1] - p[i])
-        vel = (p[i + 1] - p[i]) / (t[i + 1] - t[i]) if t_run_s < t[-1] else np.zeros(3)
+        i = min(max(bisect.bisect_right(t, tc + 1e-9) - 1, 0), len(t) - 2)
+        dt = t[i + 1] - t[i]
+        a = (tc - t[i]) / dt
+        p0, p1 = p[i], p[i + 1]
+        pos = np.array([x0 + a * (x1 - x0) for x0, x1 in zip(p0, p1, strict=True)])
+        vel = np.array([(x1 - x0) / dt for x0, x1 in zip(p0, p1, strict=True)]) if t_run_s < t[-1] else np.zeros(3)
         return pos, vel
 
 

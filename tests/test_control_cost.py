@@ -1,8 +1,9 @@
 """The tick's cheaper forms (issue 13 part 3) compute what the plain numpy forms do.
 
-The default law's task Jacobian runs on plain floats, the online map's condition check runs once
-per map update (with a Frobenius bound before any SVD) and the command guard keeps the actuation
-basis: each is held here to the reference form it replaced, on many configurations.
+The default law's task Jacobian, the command guard, u-coordinates and the measured configuration
+run on plain floats; the online map's condition check and inverse run once per map update (with a
+Frobenius bound before any SVD): each is held here to the reference (array) form it replaced, on
+many configurations.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import pytest
 
 from vertip.core.config import DEFAULT_GEOMETRY as G
 from vertip.core.control import ControllerConfig, OnlineModel, TipController, clamp_command
-from vertip.core.control.model import _cond_le
-from vertip.core.kinematics import cables_from_config
+from vertip.core.control.model import _inverse_if_cond_le, measured_config, psi_to_u, u_to_psi
+from vertip.core.errors import InvalidInputError
+from vertip.core.kinematics import cables_from_config, forward
 
 
 def _jacobian_reference(ctrl: TipController, u: np.ndarray, h: float, u_meas: np.ndarray):
@@ -50,7 +52,7 @@ def test_condition_check_decides_as_numpy_cond():
     decided = []
     for m in cases:
         want = bool(np.linalg.cond(m) <= 10)
-        assert _cond_le(m, 10.0) == want
+        assert (_inverse_if_cond_le(m, 10.0) is not None) == want
         decided.append(want)
     assert any(decided) and not all(decided)  # both branches were exercised
 
@@ -73,7 +75,9 @@ def test_cached_inverse_follows_every_map_update():
         ok = ref.n >= 20 and np.isfinite(m).all() and np.linalg.cond(m) <= 10
         want = np.linalg.solve(m, u_d - b) if ok else u_d
         for _ in range(2):
-            assert np.array_equal(model.invert(u_d), want)
+            got = model.invert(u_d)
+            assert (got is u_d) == (not ok)
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
     assert max(conds[20:]) > 10 and conds[-1] < 10  # both decisions came up after the start
 
 
@@ -84,8 +88,43 @@ def test_clamp_command_cables_are_eq_6(seed):
         psi = rng.uniform([0, -4, 0, -4], [1.5, 4, 1.5, 4])
         cmd = clamp_command(G, psi, 20.0)
         if "cable_travel" not in cmd.clamped:
-            assert np.array_equal(cmd.cables_mm, cables_from_config(G, cmd.psi_rad))
+            np.testing.assert_allclose(cmd.cables_mm, cables_from_config(G, cmd.psi_rad), rtol=0, atol=1e-12)
         other = G.replace(cables=tuple(replace(c, radius_mm=1.2 * c.radius_mm) for c in G.cables))
         cmd_o = clamp_command(other, psi, 20.0)  # another geometry object: its own basis
         if "cable_travel" not in cmd_o.clamped:
-            assert np.array_equal(cmd_o.cables_mm, cables_from_config(other, cmd_o.psi_rad))
+            np.testing.assert_allclose(cmd_o.cables_mm, cables_from_config(other, cmd_o.psi_rad), rtol=0, atol=1e-12)
+
+
+class _ArrayForm(np.ndarray):
+    """An ndarray the float fast paths do not take (they check ``type(x) is np.ndarray``)."""
+
+
+def test_float_forms_are_the_array_forms():
+    """psi_to_u / u_to_psi / clamp_command / measured_config in floats against their array forms,
+    over bends beyond theta_max, negative bends, phi far outside (-pi, pi] and the cable travel."""
+    rng = np.random.default_rng(7)
+    clamps = set()
+    short = G.replace(cable_travel_mm=6.0)  # so that some bends run out of cable
+    for k in range(400):
+        g = short if k % 2 else G
+        psi = rng.uniform([-0.5, -9, -0.5, -9], [2.0, 9, 2.0, 9])
+        np.testing.assert_allclose(psi_to_u(psi), psi_to_u(psi[None])[0], rtol=0, atol=1e-15)
+        u = psi_to_u(psi)
+        np.testing.assert_allclose(u_to_psi(u), u_to_psi(u[None])[0], rtol=0, atol=1e-15)
+        h = float(rng.uniform(G.slide_min_mm - 5, G.slide_max_mm + 5))
+        fast, ref = clamp_command(g, psi, h), clamp_command(g, psi.view(_ArrayForm), h)
+        assert fast.clamped == ref.clamped and fast.slide_mm == ref.slide_mm
+        np.testing.assert_allclose(fast.psi_rad, ref.psi_rad, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.cables_mm, ref.cables_mm, rtol=0, atol=1e-12)
+        clamps.update(fast.clamped)
+        ok = np.array([rng.uniform(0, 1.4), rng.uniform(-3, 3), rng.uniform(0, 1.4), rng.uniform(-3, 3)])
+        tips = np.asarray(forward(G, ok, h).seg_tips_mm, float)
+        np.testing.assert_allclose(
+            measured_config(G, tips, h), measured_config(G, tips.view(_ArrayForm), h), rtol=0, atol=1e-12
+        )
+    assert {"theta_max", "cable_travel", "slide_travel"} <= clamps  # every guard branch came up
+    psi_inf = np.array([1.0, np.inf, 0.5, 0.0])
+    with np.errstate(invalid="ignore"):
+        assert np.isnan(psi_to_u(psi_inf)[:2]).all()  # as numpy: NaN, not a math domain error
+    with pytest.raises(InvalidInputError):
+        clamp_command(G, psi_inf, 20.0)

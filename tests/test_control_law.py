@@ -70,9 +70,9 @@ def test_the_law_takes_a_faster_cameras_estimate_with_more_gain():
         ref = s.seg_tips_mm[-1] + np.array([2.0, 0.0, 0.0])
         st_ = replace(_state(s.seg_tips_mm, 0.0, direction=s.tip_rotation[:, 2]), frame_dt_s=frame_dt_s)
         ctrl.update(ref, None, st_, 0.0, 0.05)  # the first tick re-seeds from the measured state
-        du0 = ctrl._du.copy()
+        du0 = np.array(ctrl._du)
         ctrl.update(ref, None, replace(st_, t_s=0.05), 0.05, 0.05)
-        return ctrl._du - du0  # the feedback's correction this tick (gain x the Gauss-Newton step)
+        return np.array(ctrl._du) - du0  # the feedback's correction this tick (gain x the Gauss-Newton step)
 
     slow, fast = first_step(1 / 20), first_step(1 / 60)
     ratio = np.linalg.norm(fast) / np.linalg.norm(slow)

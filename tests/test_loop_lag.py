@@ -46,3 +46,18 @@ def test_status_reports_the_event_loop_and_runs_build_their_trajectory_off_it(tm
             assert ev["lag_ms_p50"] is not None and ev["stall_ms"] == 25.0 and ev["stalls"] >= 0
 
     asyncio.run(main())
+
+
+def test_the_console_warms_the_ik_before_serving(tmp_path):
+    """The verticalised IK's first call (numpy.polynomial import + seed fit, ~0.2 s of GIL) is paid
+    at start-up, not inside the first run request while viewers stream."""
+    from vertip.core.ik import _seed_coefficients
+
+    _seed_coefficients.cache_clear()
+
+    async def main():
+        async with running_app(tmp_path) as c:
+            await ready(c)
+            assert _seed_coefficients.cache_info().currsize >= 1
+
+    asyncio.run(main())

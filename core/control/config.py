@@ -114,6 +114,11 @@ class ControllerConfig:
         return min(float(dt_s), 1.0 / self.reference_rate_hz) if dt_s > 0 else 1.0 / self.reference_rate_hz
 
     @property
+    def compensates_cables(self) -> bool:
+        """Whether the improved law's cable inverse has anything to do (slack, play or preload set)."""
+        return self.cable_backlash_mm > 0 or self.cable_slack_mm > 0 or self.cable_preload_mm > 0
+
+    @property
     def inverts_lag(self) -> bool:
         """Whether the command inverts the identified body lag ``model_lag_s`` (default: improved law only)."""
         return (self.law == "improved") if self.lag_inversion is None else bool(self.lag_inversion)

@@ -51,8 +51,10 @@ class TipController:
         self._spans = np.array([c.segment + 1 for c in geometry.cables], float)
         self._kp = np.broadcast_to(np.atleast_1d(np.asarray(self.config.kp, float)), (4,))
         self._kdiag = self.config.gain_per_dt(self._kp, 1.0 / self.config.reference_rate_hz)  # (35) per reference tick
+        self._kdiag_f = self._kdiag.tolist()
         skew = self.config.model_curvature_skew if self.config.law == "improved" else 0.0
         self._chord = ChordInverse(skew) if skew else None
+        self._damping_eye = self.config.damping * np.eye(5)  # the task step's Levenberg term
         self.reset(np.zeros(4), geometry.slide_min_mm)
 
     # ---- state --------------------------------------------------------------------------
@@ -63,18 +65,20 @@ class TipController:
         h = self.geometry.slide_min_mm if h_mm is None else float(h_mm)
         if psi.shape != (4,) or not np.isfinite(psi).all() or not math.isfinite(h):
             raise InvalidInputError("reset needs finite psi (4,) and h")
-        self._seed: tuple[np.ndarray, float] | None = (psi_to_u(psi), h)
-        self._du = np.zeros(4)
+        # the tick's state in plain floats (4-lists): a dozen (4,) numpy operations a tick cost more
+        # than the arithmetic they do
+        self._seed: tuple[list[float], float] | None = (psi_to_u(psi).tolist(), h)
+        self._du = [0.0] * 4
         self._dh = 0.0
-        self._u_lag = psi_to_u(psi)
-        self._x_ff: np.ndarray | None = None
+        self._u_lag = psi_to_u(psi).tolist()
+        self._x_ff: list[float] | None = None
         self._last_cmd = clamp_command(self.geometry, psi, h)
         self._last_h = h
         self._q_ext: np.ndarray | None = None  # previewed feed-forward cable goals of the last tick
         self._q_dir = np.zeros(self.geometry.n_cables)  # their direction of motion (0: unknown)
-        self._prev_u_d: np.ndarray | None = None
+        self._prev_u_d: list[float] | None = None
         if not hasattr(self, "_t_bias"):
-            self._t_bias = np.zeros(2)
+            self._t_bias = [0.0, 0.0]
         if not hasattr(self, "_model"):  # the learnt plant map survives resets (it is about the body)
             self._model = OnlineModel(self.config.adapt_forgetting, self.config.adapt_prior, self.config.model_coupling)
 
@@ -100,9 +104,10 @@ class TipController:
         }
 
     # ---- helpers ------------------------------------------------------------------------
-    def _ff(self, ref: np.ndarray) -> tuple[np.ndarray, float]:
-        th1, ph1, th2, ph2, h = self._ik.solve(float(ref[0]), float(ref[1]), float(ref[2]))
-        return np.array([th1, ph1, th2, ph2]), h
+    def _ff(self, ref: list[float]) -> tuple[list[float], float]:
+        """Verticalised IK of a reference point: psi (theta1, phi1, theta2, phi2) rad and h mm."""
+        th1, ph1, th2, ph2, h = self._ik.solve(ref[0], ref[1], ref[2])
+        return [th1, ph1, th2, ph2], h
 
     def _task(self, u: np.ndarray, h: float) -> np.ndarray:
         """y = (tip xyz, tip tangent xy) of the model for (k, 4) u (scalar FK per row: cheaper
@@ -113,23 +118,25 @@ class TipController:
             y[i] = (*tip, t[0], t[1])
         return y
 
-    def _task_jacobian(self, u: np.ndarray, h: float, u_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _task_jacobian(
+        self, u: np.ndarray | list[float], h: float, u_meas: np.ndarray | list[float]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """dy/d(u, h) at u (forward differences, step 1e-5) and the tangent xy of u_meas; plain
         floats (the same operations as the numpy form in the tests, ~5x cheaper per tick)."""
         eps = 1e-5
         fk = self._fk.tips_and_tangent
-        u0 = [float(x) for x in u]
+        u0 = u.tolist() if isinstance(u, np.ndarray) else list(u)
         _, p0, t0 = fk(u0, h)
         y0 = (p0[0], p0[1], p0[2], t0[0], t0[1])
-        j = np.zeros((5, 5))
+        cols = []
         for i in range(4):
             ui = list(u0)
             ui[i] = ui[i] + eps
             _, p, t = fk(ui, h)
-            j[:, i] = [(a - b) / eps for a, b in zip((p[0], p[1], p[2], t[0], t[1]), y0, strict=True)]
-        j[2, 4] = 1.0  # d tip_z / d h
-        _, _, tm = fk([float(x) for x in u_meas], h)
-        return j, np.array((tm[0], tm[1]))
+            cols.append([(a - b) / eps for a, b in zip((p[0], p[1], p[2], t[0], t[1]), y0, strict=True)])
+        cols.append([0.0, 0.0, 1.0, 0.0, 0.0])  # d tip_z / d h
+        _, _, tm = fk(u_meas.tolist() if isinstance(u_meas, np.ndarray) else list(u_meas), h)
+        return np.array(cols).T, np.array((tm[0], tm[1]))
 
     # ---- main ---------------------------------------------------------------------------
     def update(
@@ -139,67 +146,68 @@ class TipController:
         ``dt_s`` s after the last; ``state`` None means no measurement. Returns the ControlOutput;
         raises InvalidInputError on a non-finite reference or a negative/non-finite ``dt_s``."""
         c, g = self.config, self.geometry
-        ref = np.asarray(ref_tip_mm, dtype=float).reshape(-1)
-        if ref.shape != (3,) or not np.isfinite(ref).all():
+        ref = _finite_list(ref_tip_mm, 3)
+        if ref is None:
             raise InvalidInputError(f"ref_tip_mm must be 3 finite numbers, got {ref_tip_mm!r}")
         if not (math.isfinite(dt_s) and dt_s >= 0 and math.isfinite(now_s)):
             raise InvalidInputError(f"dt_s must be finite >= 0 and now_s finite, got {dt_s!r}, {now_s!r}")
-        vel = None
-        if ref_vel_mm_s is not None:
-            vel = np.asarray(ref_vel_mm_s, float).reshape(-1)
-            if vel.shape != (3,) or not np.isfinite(vel).all():
-                vel = None
+        vel = None if ref_vel_mm_s is None else _finite_list(ref_vel_mm_s, 3)
         psi_d, h_d = self._ff(ref)
-        u_d = psi_to_u(psi_d)
+        u_d = _u(psi_d)
         lead = c.lead_at(dt_s)
-        if lead > 0 and vel is not None and np.any(vel):
-            psi_a, h_a = self._ff(ref + vel * lead)
-            u_ff, h_ff = psi_to_u(psi_a), h_a
+        if lead > 0 and vel is not None and any(vel):
+            psi_a, h_ff = self._ff([r + v * lead for r, v in zip(ref, vel, strict=True)])
+            u_ff = _u(psi_a)
         else:
             u_ff, h_ff = u_d, h_d
         # the reference's preview by the lag (the lag-inverted command leads it by about that much):
         # where the cable inverse takes the cable motion from, free of feedback and noise
         u_pre = u_ff
         if lead > 0 and c.inverts_lag:
-            u_pre = u_ff + (u_ff - u_d) * (c.model_lag_s / lead)
+            r = c.model_lag_s / lead
+            u_pre = [f + (f - d) * r for f, d in zip(u_ff, u_d, strict=True)]
         adapt = c.mode == "closed" and c.law == "improved" and c.adapt
         if adapt:
-            u_ff = self._model.invert(u_ff)
+            u_ff = self._model.invert(np.array(u_ff)).tolist()
         if self._x_ff is None:
-            self._x_ff = u_ff.copy()
+            self._x_ff = list(u_ff)
         if self._seed is not None:  # first tick after reset: continue from the actual state
             if c.mode == "closed":
-                self._du = self._seed[0] - u_ff
+                self._du = [s0 - f for s0, f in zip(self._seed[0], u_ff, strict=True)]
                 self._dh = self._seed[1] - h_ff
             self._seed = None
 
         bridged = self._bridged(state)
         age = self._age(state, bridged)
         degraded = "ok" if age <= c.max_age_hold_s else ("hold" if age <= c.max_age_pause_s else "pause")
-        err_mm = np.zeros(3)
-        e_u = np.zeros(4)
-        kp = self._kp
+        err_mm = [0.0, 0.0, 0.0]
+        e_u = [0.0, 0.0, 0.0, 0.0]
         if c.mode == "closed" and degraded == "ok" and state is not None:
             tips = state.seg_tips_mm
-            err_mm = ref - tips[-1]
-            u_c = psi_to_u(measured_config(g, tips, self._last_h, self._chord))
-            e_u = u_d - u_c
+            tip = tips[-1].tolist()
+            err_mm = [r - t for r, t in zip(ref, tip, strict=True)]
+            u_c_a = psi_to_u(measured_config(g, tips, self._last_h, self._chord))
+            u_c = u_c_a.tolist()
+            e_u = [d - m for d, m in zip(u_d, u_c, strict=True)]
             if adapt and not bridged:  # a bridged seg1_tip is the model itself: nothing to learn
-                self._model.update(self._u_lag, u_c, c.reference_rate_hz * dt_s)
-            du_old = self._du.copy()
+                self._model.update(np.array(self._u_lag), u_c_a, c.reference_rate_hz * dt_s)
+            du_old = list(self._du)
             if c.law == "paper":
-                self._du = self._du + c.gain_per_dt(kp, dt_s) * e_u
-                self._dh = self._dh + float(c.gain_per_dt(c.kz, dt_s)) * float(err_mm[2])
+                gain = c.gain_per_dt(self._kp, dt_s).tolist()
+                self._du = [d + k * e for d, k, e in zip(self._du, gain, e_u, strict=True)]
+                self._dh = self._dh + float(c.gain_per_dt(c.kz, dt_s)) * err_mm[2]
             else:
-                u_now = u_ff + self._du
+                u_now = [f + d for f, d in zip(u_ff, self._du, strict=True)]
                 jac, t_cfg = self._task_jacobian(u_now, h_ff + self._dh, u_c)
-                self._fuse_tangent(state, t_cfg, dt_s)
-                y = np.concatenate([tips[-1], t_cfg + self._t_bias])
-                e_y = np.concatenate([ref, [0.0, 0.0]]) - y
-                step = np.linalg.solve(jac.T @ jac + c.damping * np.eye(5), jac.T @ e_y)
+                tx, ty = t_cfg.tolist()
+                self._fuse_tangent(state, (tx, ty), dt_s)
+                bx, by = self._t_bias
+                e_y = np.array((err_mm[0], err_mm[1], err_mm[2], -(tx + bx), -(ty + by)))
+                jt = jac.T
+                step = np.linalg.solve(jt @ jac + self._damping_eye, jt @ e_y).tolist()
                 k = c.task_gain(dt_s, state.frame_dt_s)
-                self._du = self._du + k * step[:4]
-                self._dh = self._dh + k * float(step[4])
+                self._du = [d + k * x for d, x in zip(self._du, step[:4], strict=True)]
+                self._dh = self._dh + k * step[4]
             self._bound_integrators(du_old)
 
         if degraded == "pause" and c.mode == "closed":
@@ -210,40 +218,47 @@ class TipController:
                 # feed-forward only (the feedback loop must see the real lag, or it loses its margin):
                 # choose it so the nominal lag x' = (u - x)/tau of the feed-forward reaches u_ff in one tick
                 a = 1.0 - math.exp(-dt_s / c.model_lag_s)
-                u_lead = self._x_ff + (u_ff - self._x_ff) / a
-                self._x_ff = self._x_ff + a * (u_lead - self._x_ff)
+                x = self._x_ff
+                u_lead = [xi + (f - xi) / a for xi, f in zip(x, u_ff, strict=True)]
+                self._x_ff = [xi + a * (ul - xi) for xi, ul in zip(x, u_lead, strict=True)]
             else:
-                self._x_ff = u_ff
-            cmd = self._compose(u_lead + self._du, h_ff + self._dh)
-            if c.mode == "closed" and c.law == "improved" and cmd is not self._last_cmd:
-                cmd = self._compensate_cables(cmd, u_pre, self._model.invert(u_pre) if adapt else u_pre)
+                self._x_ff = list(u_ff)
+            cmd = self._compose([ul + d for ul, d in zip(u_lead, self._du, strict=True)], h_ff + self._dh)
+            if c.mode == "closed" and c.law == "improved" and cmd is not self._last_cmd and c.compensates_cables:
+                u_pre_a = np.array(u_pre)
+                cmd = self._compensate_cables(cmd, u_pre_a, self._model.invert(u_pre_a) if adapt else u_pre_a)
         # lag model for the estimator's occlusion bridging
+        u_cmd = psi_to_u(cmd.psi_rad).tolist()
         if c.model_lag_s > 0:
             a = 1.0 - math.exp(-dt_s / c.model_lag_s)
-            self._u_lag = self._u_lag + a * (psi_to_u(cmd.psi_rad) - self._u_lag)
+            self._u_lag = [x + a * (uc - x) for x, uc in zip(self._u_lag, u_cmd, strict=True)]
         else:
-            self._u_lag = psi_to_u(cmd.psi_rad)
+            self._u_lag = u_cmd
         self._last_cmd, self._last_h = cmd, cmd.slide_mm
-        kdiag = self._kdiag
-        v = 0.5 * float(e_u @ (kdiag * e_u))
-        psi_d_dot = np.zeros(4) if self._prev_u_d is None or dt_s <= 0 else u_d - self._prev_u_d
-        vdot = float((1 - c.lambda_) * e_u @ (kdiag * psi_d_dot) - c.lambda_ * e_u @ (kdiag * kdiag * e_u))
+        kd = self._kdiag_f
+        v = 0.5 * sum(e * k * e for e, k in zip(e_u, kd, strict=True))
+        prev = self._prev_u_d
+        psi_d_dot = [0.0] * 4 if prev is None or dt_s <= 0 else [d - p for d, p in zip(u_d, prev, strict=True)]
+        lam = c.lambda_
+        vdot = (1 - lam) * sum(e * k * p for e, k, p in zip(e_u, kd, psi_d_dot, strict=True)) - lam * sum(
+            e * k * k * e for e, k in zip(e_u, kd, strict=True)
+        )
         self._prev_u_d = u_d
         return ControlOutput(
             command=cmd,
             degraded=degraded,
-            psi_desired=psi_d,
+            psi_desired=np.array(psi_d),
             h_desired_mm=float(h_d),
-            error_mm=err_mm,
-            error_psi=e_u,
-            lyapunov_v=v,
-            lyapunov_vdot_pred=vdot,
+            error_mm=np.array(err_mm),
+            error_psi=np.array(e_u),
+            lyapunov_v=float(v),
+            lyapunov_vdot_pred=float(vdot),
             age_s=float(age),
             law=c.law if c.mode == "closed" else "open",
             bridged=bridged,
         )
 
-    def _fuse_tangent(self, state: TipState, t_cfg: np.ndarray, dt_s: float) -> None:
+    def _fuse_tangent(self, state: TipState, t_cfg: tuple[float, float], dt_s: float) -> None:
         """The configuration's tangent is precise but biased (base offset, body not PCC); the nozzle
         markers' (state.tip_direction) is unbiased but noisy: complementary filter, bias low-passed
         over tangent_bias_tau_s."""
@@ -252,7 +267,9 @@ class TipController:
         if d is None or max(ages) > self.config.max_age_hold_s or not np.isfinite(d).all():
             return
         a = 1.0 - math.exp(-dt_s / self.config.tangent_bias_tau_s)
-        self._t_bias = self._t_bias + a * (np.asarray(d, float)[:2] - t_cfg - self._t_bias)
+        dx, dy = float(d[0]), float(d[1])
+        bx, by = self._t_bias
+        self._t_bias = [bx + a * (dx - t_cfg[0] - bx), by + a * (dy - t_cfg[1] - by)]
 
     def _bridged(self, state: TipState | None) -> tuple[str, ...]:
         """("seg1_tip",) when the improved closed law runs without it this tick: it is unseen
@@ -282,21 +299,22 @@ class TipController:
         ages = [state.marker_age_s.get(m, math.inf) for m in ("seg1_tip", "seg2_tip") if m not in bridged]
         return float(max(ages))
 
-    def _bound_integrators(self, du_old: np.ndarray) -> None:
+    def _bound_integrators(self, du_old: list[float]) -> None:
         """Anti-windup: |du_k| may not grow beyond max_correction_rad (a larger seed may shrink)."""
         c = self.config
-        for k in range(2):
-            sl = slice(2 * k, 2 * k + 2)
-            n, n_old = float(np.hypot(*self._du[sl])), float(np.hypot(*du_old[sl]))
+        du = self._du
+        for k in (0, 2):
+            n, n_old = math.hypot(du[k], du[k + 1]), math.hypot(du_old[k], du_old[k + 1])
             if n > c.max_correction_rad and n > n_old:
-                self._du[sl] *= max(c.max_correction_rad, n_old) / n
-        self._dh = float(np.clip(self._dh, -c.max_slide_correction_mm, c.max_slide_correction_mm))
+                f = max(c.max_correction_rad, n_old) / n
+                du[k], du[k + 1] = du[k] * f, du[k + 1] * f
+        self._dh = min(max(float(self._dh), -c.max_slide_correction_mm), c.max_slide_correction_mm)
 
-    def _compose(self, u_cmd: np.ndarray, h_cmd: float) -> Command:
-        if not (np.isfinite(u_cmd).all() and math.isfinite(h_cmd)):
-            self._du, self._dh = np.zeros(4), 0.0
+    def _compose(self, u_cmd: list[float], h_cmd: float) -> Command:
+        if not (all(map(math.isfinite, u_cmd)) and math.isfinite(h_cmd)):
+            self._du, self._dh = [0.0] * 4, 0.0
             return self._last_cmd  # never forward a non-finite command
-        return clamp_command(self.geometry, u_to_psi(u_cmd), h_cmd)
+        return clamp_command(self.geometry, u_to_psi(np.array(u_cmd)), h_cmd)
 
     def _compensate_cables(self, cmd: Command, u_pre: np.ndarray, u_pre_model: np.ndarray) -> Command:
         """Inverse of the cables' pretension slack (deadband around zero) and friction play
@@ -309,7 +327,7 @@ class TipController:
         limit-cycle). The direction is held while the reference stands still. Every cable is then
         pulled in by cable_preload_mm per segment it spans (common mode: no bend in the model)."""
         c, g = self.config, self.geometry
-        if c.cable_backlash_mm <= 0 and c.cable_slack_mm <= 0 and c.cable_preload_mm <= 0:
+        if not c.compensates_cables:
             return cmd
         q_pre, q_pre_m = -self._b @ u_pre, -self._b @ u_pre_model
         if not (np.isfinite(q_pre).all() and np.isfinite(q_pre_m).all()):
@@ -322,3 +340,21 @@ class TipController:
         q = q + 0.5 * c.cable_backlash_mm * self._q_dir - c.cable_preload_mm * self._spans
         q = np.clip(q, -g.cable_travel_mm, g.cable_travel_mm)
         return replace(cmd, cables_mm=q)
+
+
+def _finite_list(x: ArrayLike, n: int) -> list[float] | None:
+    """``x`` as n finite floats, or None (any shape that flattens to n values, like reshape(-1))."""
+    try:
+        v = (x if type(x) is np.ndarray else np.asarray(x, dtype=float)).reshape(-1).tolist()
+    except (TypeError, ValueError):
+        return None
+    if len(v) != n:
+        return None
+    v = [float(a) for a in v]
+    return v if all(map(math.isfinite, v)) else None
+
+
+def _u(psi: list[float]) -> list[float]:
+    """psi_to_u for one (theta1, phi1, theta2, phi2) list."""
+    th1, ph1, th2, ph2 = psi
+    return [th1 * math.cos(ph1), th1 * math.sin(ph1), th2 * math.cos(ph2), th2 * math.sin(ph2)]

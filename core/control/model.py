@@ -18,6 +18,15 @@ from ..types import Command
 
 def psi_to_u(psi: np.ndarray) -> np.ndarray:
     """(..., 2n) per-segment (theta, phi) rad -> u = (theta cos phi, theta sin phi) rad (continuous where phi wraps)."""
+    if type(psi) is np.ndarray and psi.ndim == 1:  # the tick's case: floats beat four strided ufuncs 3x
+        v = psi.tolist()
+        out: list[float] = []
+        try:
+            for i in range(0, len(v) - 1, 2):
+                out += (v[i] * math.cos(v[i + 1]), v[i] * math.sin(v[i + 1]))
+            return np.array(out)
+        except ValueError:  # cos(inf): numpy's NaN below, as before
+            pass
     psi = np.asarray(psi, float)
     u = np.empty_like(psi)
     u[..., 0::2] = psi[..., 0::2] * np.cos(psi[..., 1::2])
@@ -27,6 +36,12 @@ def psi_to_u(psi: np.ndarray) -> np.ndarray:
 
 def u_to_psi(u: np.ndarray) -> np.ndarray:
     """Inverse of ``psi_to_u``: (..., 2n) u rad -> (theta >= 0, phi in (-pi, pi]) rad."""
+    if type(u) is np.ndarray and u.ndim == 1:
+        v = u.tolist()
+        out: list[float] = []
+        for i in range(0, len(v) - 1, 2):
+            out += (math.hypot(v[i], v[i + 1]), math.atan2(v[i + 1], v[i]))
+        return np.array(out)
     u = np.asarray(u, float)
     psi = np.empty_like(u)
     psi[..., 0::2] = np.hypot(u[..., 0::2], u[..., 1::2])
@@ -48,11 +63,66 @@ def _basis(geometry: RobotGeometry) -> np.ndarray:
     return hit[1]
 
 
+_ROWS: dict[int, tuple[RobotGeometry, tuple[tuple[float, ...], ...]]] = {}
+
+
+def _basis_rows(geometry: RobotGeometry) -> tuple[tuple[float, ...], ...]:
+    hit = _ROWS.get(id(geometry))
+    if hit is None or hit[0] is not geometry:
+        if len(_ROWS) > 64:
+            _ROWS.clear()
+        hit = (geometry, tuple(tuple(float(x) for x in row) for row in _basis(geometry)))
+        _ROWS[id(geometry)] = hit
+    return hit[1]
+
+
+def _clamp_floats(
+    geometry: RobotGeometry, psi_rad: ArrayLike, h_mm: float, pump_on: bool, clamped: tuple[str, ...]
+) -> Command | None:
+    """``clamp_command`` in plain floats for a (2n,) array inside the cable travel (the tick's
+    case, ~4x cheaper than the array form); None for anything else (the array form decides)."""
+    if type(psi_rad) is not np.ndarray or psi_rad.shape != (2 * geometry.n_segments,):
+        return None
+    v = psi_rad.tolist()
+    h = float(h_mm)
+    if not (all(math.isfinite(x) for x in v) and math.isfinite(h)):
+        return None  # the array form raises
+    hit = list(clamped)
+    th_max = geometry.theta_max_rad
+    u: list[float] = []
+    for i in range(0, len(v), 2):
+        th, ph = v[i], v[i + 1]
+        if th < 0:  # a negative bend is the same bend in the opposite plane
+            th, ph = -th, ph + math.pi
+        if th > th_max:
+            th = th_max
+            if "theta_max" not in hit:
+                hit.append("theta_max")
+        w = math.fmod(ph + math.pi, 2 * math.pi)  # wrap_angle: (-pi, pi]
+        w = (w + 2 * math.pi if w < 0 else w) - math.pi
+        ph = math.pi if w == -math.pi else w
+        v[i], v[i + 1] = th, ph
+        u += (th * math.cos(ph), th * math.sin(ph))
+    travel = geometry.cable_travel_mm
+    q = [-sum(b * x for b, x in zip(row, u, strict=True)) for row in _basis_rows(geometry)]
+    if any(abs(x) > travel for x in q):
+        return None
+    if h < geometry.slide_min_mm or h > geometry.slide_max_mm:
+        hit.append("slide_travel")
+        h = min(max(h, geometry.slide_min_mm), geometry.slide_max_mm)
+    return Command(
+        psi_rad=np.array(v), cables_mm=np.array(q), slide_mm=h, pump_on=bool(pump_on), clamped=tuple(dict.fromkeys(hit))
+    )
+
+
 def clamp_command(
     geometry: RobotGeometry, psi_rad: ArrayLike, h_mm: float, *, pump_on: bool = False, clamped: tuple[str, ...] = ()
 ) -> Command:
     """Pure last guard: theta in [0, theta_max], phi wrapped, |q| <= cable_travel_mm, h in slide travel.
     Raises InvalidInputError on NaN/inf (nothing non-finite is ever turned into a command)."""
+    fast = _clamp_floats(geometry, psi_rad, h_mm, pump_on, clamped)
+    if fast is not None:
+        return fast
     psi = np.array(psi_rad, dtype=float).reshape(-1)
     if psi.shape != (2 * geometry.n_segments,) or not np.isfinite(psi).all() or not math.isfinite(float(h_mm)):
         raise InvalidInputError("command psi/h must be finite with shape (2n,)")
@@ -120,6 +190,19 @@ def measured_config(
     segment 1's (measured) tip frame. ``chord_inverse`` (a ChordInverse) corrects each bend for
     a known curvature skew (the tip frame keeps the true bend)."""
     fix = chord_inverse or (lambda th: th)
+    if type(seg_tips_mm) is np.ndarray and seg_tips_mm.shape == (2, 3):  # the tick's case, in floats
+        (x1, y1, z1), (x2, y2, z2) = seg_tips_mm.tolist()
+        base_z = geometry.rcm_to_base_mm + float(h_mm)
+        th1_f = float(fix(2.0 * math.atan2(math.hypot(x1, y1), z1 - base_z)))
+        ph1_f = math.atan2(y1, x1)
+        ct, st, cp, sp = math.cos(th1_f), math.sin(th1_f), math.cos(ph1_f), math.sin(ph1_f)
+        dx, dy, dz = x2 - x1, y2 - y1, z2 - z1
+        # R1^T d with R1 = Rz(phi) Ry(theta) Rz(-phi) (kinematics.segment_rotation)
+        c = cp * sp * (ct - 1)
+        px = (cp * cp * ct + sp * sp) * dx + c * dy - cp * st * dz
+        py = c * dx + (sp * sp * ct + cp * cp) * dy - sp * st * dz
+        pz = cp * st * dx + sp * st * dy + ct * dz
+        return np.array([th1_f, ph1_f, float(fix(2.0 * math.atan2(math.hypot(px, py), pz))), math.atan2(py, px)])
     base = np.array([0.0, 0.0, geometry.rcm_to_base_mm + h_mm])
     p1 = seg_tips_mm[0] - base
     th1_raw, ph1 = segment_config_from_position(p1)
@@ -129,16 +212,18 @@ def measured_config(
     return np.array([float(th1), float(ph1), fix(float(th2)), float(ph2)])
 
 
-def _cond_le(m: np.ndarray, bound: float) -> bool:
-    """cond_2(m) <= bound, deciding as np.linalg.cond(m) <= bound does: the Frobenius product
-    ||m||_F ||m^-1||_F >= cond_2 settles the usual near-identity case without an SVD."""
+def _inverse_if_cond_le(m: np.ndarray, bound: float) -> np.ndarray | None:
+    """m^-1 when cond_2(m) <= bound (deciding as np.linalg.cond(m) <= bound does), else None: the
+    Frobenius product ||m||_F ||m^-1||_F >= cond_2 settles the usual near-identity case without an SVD."""
     try:
         inv = np.linalg.inv(m)
     except np.linalg.LinAlgError:
-        return False
-    if np.isfinite(inv).all() and float(np.sqrt((m * m).sum() * (inv * inv).sum())) <= bound:
-        return True
-    return bool(np.linalg.cond(m) <= bound)
+        return None
+    if not np.isfinite(inv).all():
+        return None
+    if float(np.sqrt((m * m).sum() * (inv * inv).sum())) <= bound or np.linalg.cond(m) <= bound:
+        return inv
+    return None
 
 
 class OnlineModel:
@@ -156,8 +241,8 @@ class OnlineModel:
         self.has_prior = coupling != 0.0
         self.p = np.eye(5) / prior
         self.n = 0.0
-        self._cond_of: np.ndarray | None = None
-        self._cond_ok = False
+        self._inv_of: np.ndarray | None = None  # the theta whose M^-1 is cached
+        self._m_inv: np.ndarray | None = None  # None: not invertible (or not well conditioned)
 
     def update(self, u_cmd: np.ndarray, u_meas: np.ndarray, weight: float = 1.0) -> None:
         """One sample of weight ``weight`` (ticks at the reference rate it stands for): at 100 Hz
@@ -177,20 +262,23 @@ class OnlineModel:
         out = np.append(u_cmd, 1.0) @ self.theta
         return out if np.isfinite(out).all() else u_cmd
 
-    def _invertible(self) -> bool:
-        """M finite and well conditioned: one SVD per map update (``invert`` runs twice a tick on
-        the same map; ``update`` makes a new theta array, so its identity keys the cache)."""
-        if self._cond_of is not self.theta:
+    def _inverse(self) -> np.ndarray | None:
+        """M^-1 when M is finite and well conditioned, else None: once per map update (``invert``
+        runs twice a tick on the same map; ``update`` makes a new theta array, so its identity
+        keys the cache; one inverse instead of two solves a tick)."""
+        if self._inv_of is not self.theta:
             m = self.theta[:4].T
-            self._cond_ok = bool(np.isfinite(m).all()) and _cond_le(m, 10.0)
-            self._cond_of = self.theta
-        return self._cond_ok
+            self._m_inv = _inverse_if_cond_le(m, 10.0) if np.isfinite(m).all() else None
+            self._inv_of = self.theta
+        return self._m_inv
 
     def invert(self, u_d: np.ndarray) -> np.ndarray:
         """The (4,) command u rad that the map says reaches ``u_d``; ``u_d`` itself until the map has
-        20 samples (or a prior) and while it is ill-conditioned or the solve is not finite."""
-        if (self.n < 20 and not self.has_prior) or not self._invertible():
+        20 samples (or a prior) and while it is ill-conditioned or the result is not finite."""
+        if self.n < 20 and not self.has_prior:
             return u_d
-        m, b = self.theta[:4].T, self.theta[4]
-        u = np.linalg.solve(m, u_d - b)
+        m_inv = self._inverse()
+        if m_inv is None:
+            return u_d
+        u = m_inv @ (u_d - self.theta[4])
         return u if np.isfinite(u).all() else u_d

@@ -270,6 +270,7 @@ class SimCamera(_Device):
         self.render_cpu_s: deque[float] = deque(maxlen=1024)  # thread CPU time of each render
         self.frames_rendered = 0
         self._cache: Frame | None = None
+        self._drop_memo: dict[tuple[int, float], bool] = {}
         self._slot = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -298,7 +299,14 @@ class SimCamera(_Device):
     def _dropped(self, n: int) -> bool:
         if self.drop_rate <= 0 or n == 0:
             return False
-        return np.random.default_rng([self._w.seed, 7, n]).random() < self.drop_rate
+        # every tick asks about the same few frames, and a seeded Generator costs ~20 us to make
+        key = (n, self.drop_rate)
+        hit = self._drop_memo.get(key)
+        if hit is None:
+            if len(self._drop_memo) > 64:
+                self._drop_memo.clear()
+            hit = self._drop_memo[key] = bool(np.random.default_rng([self._w.seed, 7, n]).random() < self.drop_rate)
+        return hit
 
     def _due(self) -> _Job | None:
         """The newest delivered frame newer than the cached one, snapshotted under the world lock:

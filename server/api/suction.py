@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -57,6 +58,13 @@ class SharedImage:
             pass
 
 
+def share_if_large(rgb: np.ndarray) -> SharedImage | None:
+    """The image in shared memory when it is big enough to go to the planner that way (else None).
+    Callers on the event loop do this in a worker thread: creating and filling 25 MB of shared
+    memory for a 4K image (page faults + copy) stalled viewers' telemetry by ~30 ms."""
+    return SharedImage(rgb) if rgb.nbytes >= SHARE_BYTES else None
+
+
 def plan_from_shared(geometry, spec: tuple, calibration: Any, body: Any) -> dict[str, Any]:
     """Planner process: map the API's shared image, copy it out, plan."""
     from multiprocessing import resource_tracker, shared_memory
@@ -97,10 +105,14 @@ class Store:
     images: dict[str, dict[str, Any]] = field(default_factory=dict)
     plans: dict[str, dict[str, Any]] = field(default_factory=dict)
 
-    def add_image(self, rgb: np.ndarray, source: str, calibration: Any = None) -> str:
-        """Store an RGB image (H, W, 3 uint8) and return its new id; large images go to shared memory."""
+    def add_image(
+        self, rgb: np.ndarray, source: str, calibration: Any = None, *, shared: SharedImage | None = None
+    ) -> str:
+        """Store an RGB image (H, W, 3 uint8) and return its new id; large images go to shared memory
+        (``shared``: already there, see ``share_if_large``)."""
         iid = f"i{next(_ids)}"
-        shared = SharedImage(rgb) if rgb.nbytes >= SHARE_BYTES else None
+        if shared is None:
+            shared = share_if_large(rgb)
         self.images[iid] = {
             "rgb": rgb if shared is None else shared.array,
             "source": source,
@@ -252,11 +264,16 @@ async def upload(request: Request, c: AppContext = Depends(ctx), _=Depends(lease
         if len(buf) > cap + 65536:
             raise PayloadTooLarge(f"image is over the {cap}-byte limit; send a smaller PNG/JPEG")
     ctype = request.headers.get("content-type", "")
-    data = _multipart_file(bytes(buf), ctype) if ctype.startswith("multipart/") else bytes(buf)
-    if len(data) > cap:
-        raise PayloadTooLarge(f"image is {len(data)} bytes, over the {cap}-byte limit; send a smaller PNG/JPEG")
-    rgb = await _in_executor(c, _decode, data, cap)
-    iid = store(c).add_image(rgb, "upload")
+
+    def prepare() -> tuple[np.ndarray, SharedImage | None]:  # ~14 MB copied and parsed: off the event loop
+        data = _multipart_file(bytes(buf), ctype) if ctype.startswith("multipart/") else bytes(buf)
+        if len(data) > cap:
+            raise PayloadTooLarge(f"image is {len(data)} bytes, over the {cap}-byte limit; send a smaller PNG/JPEG")
+        rgb = _decode(data, cap)
+        return rgb, share_if_large(rgb)
+
+    rgb, shared = await _in_executor(c, prepare)
+    iid = store(c).add_image(rgb, "upload", shared=shared)
     return {"image_id": iid, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]), "calibrated": False}
 
 
@@ -352,7 +369,19 @@ async def plan(request: Request, body: PlanRequest, c: AppContext = Depends(ctx)
         and may_touch_shared_view(c, request)
     ):
         c.endoscope_hub.show_plan(plan_d)  # viewers see the plan on the live view
-    return _jsonable({k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")})
+    reply = {k: v for k, v in plan_d.items() if k not in ("mask", "region_rcm_mm", "_plan")}
+    # a path of thousands of points as JSON is tens of ms of pure Python: encoded in a worker thread
+    return Response(await _in_executor(c, _json_bytes, reply), media_type="application/json")
+
+
+def _json_bytes(o: Any) -> bytes:
+    """``o`` as JSON bytes, as FastAPI would encode the reply (numpy values converted, non-finite
+    floats as null, models through ``jsonable_encoder``)."""
+    from fastapi.encoders import jsonable_encoder
+
+    return json.dumps(
+        jsonable_encoder(_jsonable(o)), ensure_ascii=False, allow_nan=False, separators=(",", ":")
+    ).encode("utf-8")
 
 
 def keep_plan(c: AppContext, plan_d: dict[str, Any], image_id: str) -> str:
