@@ -20,7 +20,7 @@ class Pipeline:
     """The perception-estimation-control chain a loop runs: tracker, estimator, controller factory, camera-to-RCM
     transform (4x4, mm) and the dynamics shown in status."""
 
-    tracker: Any  # .track(frame) -> Measurement
+    tracker: Any  # .track(frame) -> Measurement (the default: marker tracker -> reference correction)
     estimator: Any  # .update(meas | None, now_s) -> TipState ; .reset(...) optional
     make_controller: Callable[[str], Any]  # mode "closed"|"open" -> obj with .reset(psi, h), .update(...)
     camera_to_rcm: np.ndarray | None = None
@@ -28,15 +28,19 @@ class Pipeline:
 
 
 def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:
-    """The default pipeline: core's marker tracker, tip estimator and tip controller."""
+    """The default pipeline: core's marker tracker and the reference-marker correction (when the layout has a
+    reference; else status reads "no reference marker"), tip estimator and tip controller."""
     from vertip.core.control import ControllerConfig, TipController
     from vertip.core.estimation import TipEstimator
+    from vertip.core.reference import ReferenceCorrection, ReferencedTracker
     from vertip.core.tracking import MarkerTracker
 
     h = np.asarray(
         getattr(rig, "camera_to_rcm", None) if getattr(rig, "camera_to_rcm", None) is not None else np.eye(4), float
     )
-    tracker = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=geometry.markers.spec_dict())
+    ref = geometry.markers.reference
+    markers = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=geometry.markers.spec_dict())
+    tracker = ReferencedTracker(markers, None if ref is None else ReferenceCorrection(ref.position_mm))
     estimator = TipEstimator(geometry)
 
     if dynamics is not None:  # identified robot: the default law's model and compensation from the file

@@ -123,7 +123,7 @@ def test_threaded_faults_stop_occlusion_nan():
         _pose(rig, clock, [25.0, 5.0, 168.0], 3.0)
         tracker = MarkerTracker(rig.camera_to_rcm)
         seen = tracker.track(_frame(rig, _expected_seq(rig, clock)))
-        assert set(seen.points_mm) == {"seg1_tip", "seg2_tip", "tip_marker_1", "tip_marker_2"}
+        assert set(seen.points_mm) == {"seg1_tip", "seg2_tip", "tip_marker_1", "tip_marker_2", "reference"}
 
         rig.faults.occlude("tip_marker_2", 0.5)
         clock.t += 0.2

@@ -156,7 +156,7 @@ def test_fault_camera_stop_nan_and_occlusion():
     _pose(rig, clock, [25.0, 5.0, 168.0])
     tracker = MarkerTracker(rig.camera_to_rcm)
     seen = tracker.track(rig.camera.latest())
-    assert set(seen.points_mm) == {"seg1_tip", "seg2_tip", "tip_marker_1", "tip_marker_2"}
+    assert set(seen.points_mm) == {"seg1_tip", "seg2_tip", "tip_marker_1", "tip_marker_2", "reference"}
 
     rig.faults.occlude("tip_marker_2", 0.5)
     clock.t += 0.2

@@ -50,8 +50,10 @@ def test_tracker_recovers_marker_positions_within_noise():
         truth = rig.world.snapshots[frame.seq]
         m = tracker.track(frame)
         assert len(m.points_mm) >= 3
+        assert "reference" in m.points_mm  # the mount's bead, where the layout puts it
+        where = {**truth.markers_mm, "reference": np.asarray(G.markers.reference.position_mm)}
         for name, pt in m.points_mm.items():
-            errs.append(np.linalg.norm(pt - truth.markers_mm[name]))
+            errs.append(np.linalg.norm(pt - where[name]))
             assert m.pixel_uv[name].shape == (2,)
         if "tip_marker_1" in m.points_mm and "tip_marker_2" in m.points_mm:
             theta_err.append(

@@ -54,7 +54,7 @@ def test_sim_camera_848x480_at_60fps_frames_and_timestamps():
         assert clock.t - latency - 1 / 60 - 1e-9 <= f.t_s <= clock.t - latency + 1e-9  # newest delivered
         if f.seq > 30:
             m = tracker.track(f)
-            assert set(m.points_mm) == set(MARKERS)
+            assert set(m.points_mm) == {*MARKERS, "reference"}  # the sim layout's mount bead too
             errs_mm.append(np.linalg.norm(m.points_mm["seg2_tip"] - _truth_at(rig, f.seq)))
     seqs = sorted(frames)
     assert len(seqs) >= 0.95 * 60 * (2.0 - latency)  # ~60 fps: ticks at 100 Hz never miss a frame

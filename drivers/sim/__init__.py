@@ -134,7 +134,9 @@ def make_sim_rig(
         plant = make_plant(geometry, spec.name, plant_params)
     world = SimWorld(geometry, plant, clock=clock, camera_fps=camera_fps, seed=seed)
     true_h = default_camera_to_rcm() if camera_to_rcm is None else np.asarray(camera_to_rcm, float)
-    renderer = SceneRenderer(true_h, intrinsics=intrinsics or D435_640x480, noise=noise or cam["noise"])
+    renderer = SceneRenderer(
+        true_h, intrinsics=intrinsics or D435_640x480, noise=noise or cam["noise"], reference=geometry.markers.reference
+    )
     rng = np.random.default_rng([seed, 3])
     calib_h = _perturb(true_h, rng, cam["calib_mm"], cam["calib_deg"])
     camera = SimCamera(

@@ -6,7 +6,8 @@ ray-casts only the small patches of the spherical markers (exact sphere depth, L
 so a 640x480 frame costs a few ms.
 
 Marker colours (RGB) and what the tracker thresholds on (see core/tracking.DEFAULT_MARKER_SPECS):
-seg1_tip green, seg2_tip magenta, tip_marker_1/2 blue (told apart by position along the tip).
+seg1_tip green, seg2_tip magenta, tip_marker_1/2 blue (told apart by position along the tip), and
+the layout's fixed reference marker on the mount (yellow-orange), painted at its true place.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import cv2
 import numpy as np
 
 from vertip.core.calibration import DEFAULT_BOARD
+from vertip.core.markers import DEFAULT_MARKER_LAYOUT, REFERENCE, ReferenceMarker
 from vertip.core.plant import PlantState
 from vertip.core.tracking import DEFAULT_MARKER_SPECS
 from vertip.core.types import D435_640x480, Intrinsics
@@ -87,6 +89,7 @@ class SceneRenderer:
     board_to_rcm: np.ndarray = field(default_factory=default_board_to_rcm)
     noise: RenderNoise = field(default_factory=RenderNoise)
     show_board: bool = True
+    reference: ReferenceMarker | None = DEFAULT_MARKER_LAYOUT.reference  # the mount's bead (None: no reference)
 
     def __post_init__(self) -> None:
         self._rcm_to_cam = np.linalg.inv(self.camera_to_rcm)
@@ -169,6 +172,10 @@ class SceneRenderer:
                     continue
                 c = state.markers_mm[name] + rng.normal(0.0, self.noise.centre_jitter_mm, 3)
                 self._draw_sphere(rgb, depth, self.to_cam(c), spec.radius_mm, spec.rgb, rng, bias)
+            ref = self.reference
+            if ref is not None and REFERENCE not in hidden:  # last: the robot's noise draws stay as they were
+                c = np.asarray(ref.position_mm) + rng.normal(0.0, self.noise.centre_jitter_mm, 3)
+                self._draw_sphere(rgb, depth, self.to_cam(c), ref.spec.radius_mm, ref.spec.rgb, rng, bias)
         if nan_depth:
             depth[:] = np.nan
         return rgb, depth
