@@ -113,7 +113,7 @@ class ReferenceCorrection:
             self.status = _with(st, outliers=st.outliers + 1)
             return "refused"
         est = self._estimate
-        dt = 0.0 if self._t is None else min(max(t - self._t, 0.0), 0.2)  # a gap is not a long step
+        dt = 0.0 if self._t is None else min(max(t - self._t, 0.0), 0.1)  # after a gap: one frame's weight
         if est is not None and self._n >= c.warmup_frames and float(np.linalg.norm(z - est)) > c.gate_mm:
             self._run += 1
             if self._run < c.relock_frames:
@@ -165,6 +165,12 @@ def _with(s: ReferenceStatus, **kw: Any) -> ReferenceStatus:
     from dataclasses import replace
 
     return replace(s, **kw)
+
+
+def reference_status(tracker: Any) -> dict[str, Any]:
+    """The status of ``tracker``'s reference correction (plain JSON); "no reference marker" for any other tracker."""
+    st = getattr(tracker, "status", None)
+    return (st if isinstance(st, ReferenceStatus) else ABSENT).to_dict()
 
 
 class ReferencedTracker:

@@ -47,6 +47,7 @@ class HardwareRig(Rig):
     """
 
     actuators: DynamixelCables
+    reference_marker: bool = False  # [camera] reference_marker: today's rigs have none
     camera_to_rcm: np.ndarray | None = None
     after_open: Callable[[], None] | None = None
 
@@ -87,5 +88,6 @@ def make_hardware_rig(
         pump=pump,
         camera=camera,
         endoscope=OpenCVCamera(config.endoscope) if config.endoscope is not None else None,
+        reference_marker=config.camera.reference_marker,
     )
     return rig

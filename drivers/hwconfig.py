@@ -196,6 +196,10 @@ class RealSenseConfig:
     height_px: int = 480
     fps_hz: int = 30
     frame_timeout_s: float = 1.0
+    reference_marker: bool = False
+    """The mount carries the layout's reference marker (where and what colour: geometry.markers.reference),
+    whose offset corrects the camera calibration's bias (core/reference.py); false: tracked as before,
+    the status reads "no reference marker"."""
 
     def __post_init__(self) -> None:
         check_choice("camera.kind", self.kind, CAMERA_KINDS)

@@ -150,7 +150,8 @@ class Camera(Protocol):
 
 @dataclass
 class Rig:
-    """Everything the server drives. ``mode`` is "sim" or "hardware"."""
+    """Everything the server drives. ``mode`` is "sim" or "hardware". ``reference_marker``: the mount
+    carries the layout's fixed reference marker (geometry.markers.reference; the simulator paints it)."""
 
     mode: str
     actuators: CableActuators
@@ -158,6 +159,7 @@ class Rig:
     pump: Pump
     camera: Camera
     endoscope: Camera | None = None
+    reference_marker: bool = True
 
     def devices(self) -> list[Device]:
         """The devices present, in open order (actuators, slide, pump, camera, endoscope)."""

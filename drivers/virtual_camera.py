@@ -81,6 +81,8 @@ class VirtualCamera(_Grabber):
             pose,
             intrinsics=self.intrinsics,
             noise=RenderNoise(depth_sigma_mm=0.5, depth_frame_bias_mm=0.0, centre_jitter_mm=0.0, hole_rate=0.0),
+            # the layout's reference bead only on a rig whose mount has one ([camera] reference_marker)
+            reference=self.geometry.markers.reference if self.config.reference_marker else None,
         )
         self._running = True
         self._start(self._grab)

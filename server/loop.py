@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from vertip.core.metrics import percentile
+from vertip.core.reference import reference_status
 from vertip.server.config import ServerConfig
 from vertip.server.control.records import TelemetryText, TickRecord, event_rows, telemetry_from_record, to_row
 from vertip.server.control.step import STAGES, ControlStep
@@ -373,7 +374,8 @@ class ControlLoop(ControlStep):
             "calibration": {
                 "camera_to_rcm": None
                 if self.pipe.camera_to_rcm is None
-                else np.asarray(self.pipe.camera_to_rcm).tolist()
+                else np.asarray(self.pipe.camera_to_rcm).tolist(),
+                "reference_marker": reference_status(self.pipe.tracker),
             },
             "mode": self.rig.mode,
             "rate_hz": self.cfg.rate_hz,
@@ -417,6 +419,7 @@ class ControlLoop(ControlStep):
             "health_issue": self.health_issue,
             "device_issues": dict(self.device_issues),
             "dynamics_identified": getattr(self.pipe, "dynamics", None) is not None,
+            "reference_marker": reference_status(self.pipe.tracker),  # state "no reference marker" without one
             "servo_hardware_error": None if self.reading is None else [int(e) for e in self.reading.hardware_error],
             "reference_tip_mm": self.reference_tip().tolist(),  # where a relative jog starts
         }

@@ -32,14 +32,17 @@ def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) ->
     reference; else status reads "no reference marker"), tip estimator and tip controller."""
     from vertip.core.control import ControllerConfig, TipController
     from vertip.core.estimation import TipEstimator
+    from vertip.core.markers import REFERENCE
     from vertip.core.reference import ReferenceCorrection, ReferencedTracker
     from vertip.core.tracking import MarkerTracker
 
     h = np.asarray(
         getattr(rig, "camera_to_rcm", None) if getattr(rig, "camera_to_rcm", None) is not None else np.eye(4), float
     )
-    ref = geometry.markers.reference
-    markers = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=geometry.markers.spec_dict())
+    # the layout says where the reference sits, the rig whether its mount carries one
+    ref = geometry.markers.reference if getattr(rig, "reference_marker", False) else None
+    specs = {n: s for n, s in geometry.markers.spec_dict().items() if ref is not None or n != REFERENCE}
+    markers = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=specs)
     tracker = ReferencedTracker(markers, None if ref is None else ReferenceCorrection(ref.position_mm))
     estimator = TipEstimator(geometry)
 
