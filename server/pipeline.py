@@ -27,23 +27,33 @@ class Pipeline:
     dynamics: dict | None = None  # the identified dynamics the default law uses (shown in status)
 
 
-def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:
-    """The default pipeline: core's marker tracker and the reference-marker correction (when the layout has a
-    reference; else status reads "no reference marker"), tip estimator and tip controller."""
-    from vertip.core.control import ControllerConfig, TipController
-    from vertip.core.estimation import TipEstimator
+def _camera_to_rcm(rig: Any) -> np.ndarray:
+    h = getattr(rig, "camera_to_rcm", None)
+    return np.asarray(h if h is not None else np.eye(4), float)
+
+
+def make_tracker(geometry: RobotGeometry, rig: Any) -> Any:
+    """What the estimator is fed on ``rig``: core's marker tracker, then the reference-marker correction when the
+    layout has a reference and the rig's mount carries it (else its status reads "no reference marker"). The
+    control step and the dynamics identification both measure through it (one bias, or none, for both)."""
     from vertip.core.markers import REFERENCE
     from vertip.core.reference import ReferenceCorrection, ReferencedTracker
     from vertip.core.tracking import MarkerTracker
 
-    h = np.asarray(
-        getattr(rig, "camera_to_rcm", None) if getattr(rig, "camera_to_rcm", None) is not None else np.eye(4), float
-    )
     # the layout says where the reference sits, the rig whether its mount carries one
     ref = geometry.markers.reference if getattr(rig, "reference_marker", False) else None
     specs = {n: s for n, s in geometry.markers.spec_dict().items() if ref is not None or n != REFERENCE}
-    markers = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=specs)
-    tracker = ReferencedTracker(markers, None if ref is None else ReferenceCorrection(ref.position_mm))
+    markers = MarkerTracker(_camera_to_rcm(rig), intrinsics=rig.camera.intrinsics, specs=specs)
+    return ReferencedTracker(markers, None if ref is None else ReferenceCorrection(ref.position_mm))
+
+
+def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:
+    """The default pipeline: :func:`make_tracker`, tip estimator and tip controller."""
+    from vertip.core.control import ControllerConfig, TipController
+    from vertip.core.estimation import TipEstimator
+
+    h = _camera_to_rcm(rig)
+    tracker = make_tracker(geometry, rig)
     estimator = TipEstimator(geometry)
 
     if dynamics is not None:  # identified robot: the default law's model and compensation from the file

@@ -53,3 +53,19 @@ def test_preload_cache_follows_the_estimator(tmp_path, monkeypatch):
     p = bt._preload_path("paper", _fit())
     est.write_text("A = 2\n")
     assert bt._preload_path("paper", _fit()) != p
+
+
+def test_both_caches_follow_the_reference_correction(tmp_path, monkeypatch):
+    """Identification and preload selection measure through the reference-marker correction: a changed
+    correction re-identifies and re-selects (a fit that absorbed the camera's bias cost harsh 1.5 mm)."""
+    pkg = tmp_path / "pkg"
+    for d in ("core/control", "server/control", "server/commands"):
+        (pkg / d).mkdir(parents=True)
+    ref = pkg / "core" / "reference.py"
+    ref.write_text("TAU = 2.0\n")
+    monkeypatch.setattr(bt, "__file__", str(pkg / "server" / "commands" / "bench_tracking.py"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    p, k = bt._preload_path("paper", _fit()), bt._code_key(*bt._IDENT_CODE)
+    ref.write_text("TAU = 1.0\n")
+    assert bt._preload_path("paper", _fit()) != p
+    assert bt._code_key(*bt._IDENT_CODE) != k

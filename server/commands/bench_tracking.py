@@ -20,6 +20,7 @@ import numpy as np
 
 from vertip.core.config import DEFAULT_GEOMETRY, RobotGeometry
 from vertip.core.control import ControllerConfig, TipController
+from vertip.core.markers import REFERENCE
 from vertip.core.metrics import PAPER_TABLE_I, PAPER_TABLE_II, percentile, rmse_table
 from vertip.core.trajectories import PAPER_DURATIONS_S, Trajectory, make_trajectory
 from vertip.drivers.sim import make_sim_rig
@@ -41,6 +42,16 @@ class ManualClock:
 
 
 _DYNAMICS: dict[str, object] = {}
+# what an identification runs: the fit, the plants, and the measurement (tracker, reference correction, collect)
+_IDENT_CODE = (
+    "core/identification.py",
+    "core/plants",
+    "core/plant.py",
+    "core/tracking.py",
+    "core/markers.py",
+    "core/reference.py",
+    "server/commands/calibrate_dynamics.py",
+)
 
 
 def bench_dynamics(geometry: RobotGeometry, plant: str):
@@ -56,7 +67,7 @@ def bench_dynamics(geometry: RobotGeometry, plant: str):
     f = shipped_sim_file(plant)
     cache_dir = _cache_dir()
     # keyed on the code that produced it: a changed fit or plant model never reuses an old result
-    cache = cache_dir / f"{f.stem}-{_code_key('core/identification.py', 'core/plants', 'core/plant.py')}.json"
+    cache = cache_dir / f"{f.stem}-{_code_key(*_IDENT_CODE)}.json"
     cal = None
     for p in (f, cache):
         if p.exists():
@@ -103,11 +114,13 @@ def _code_key(*parts: str, extra: str = "") -> str:
 
 def _preload_path(plant: str, cal: Any) -> Path:
     """Where the preload chosen for ``cal`` (its fit, preload not yet chosen) is cached: keyed on the
-    fit and on the law and estimator that the selection runs (a new fit, law or estimator re-selects)."""
+    fit and on the law, estimator and reference correction that the selection runs (a new one re-selects)."""
     import json
 
     fit = json.dumps(replace(cal, cable_preload_mm=0.0).to_dict(), sort_keys=True)
-    key = _code_key("core/control", "core/estimation.py", "core/identification.py", "server/control", extra=fit)
+    key = _code_key(
+        "core/control", "core/estimation.py", "core/reference.py", "core/identification.py", "server/control", extra=fit
+    )
     return _cache_dir() / f"preload-{plant.replace(':', '-')}-{key}.json"
 
 
@@ -419,7 +432,7 @@ def stage_costs(
     from vertip.server.states import Request, State
 
     cost: dict[str, list[float]] = {
-        k: [] for k in ("plant", "render", "tracker", "tracker_legacy", "estimator", "controller", "step")
+        k: [] for k in ("plant", "render", "tracker", "tracker_legacy", "reference", "estimator", "controller", "step")
     }
     active = [False]
     cmp: dict[str, Any] = {"max_diff_mm": 0.0, "same": True, "n": 0}
@@ -448,24 +461,32 @@ def stage_costs(
             camera_size_px=camera_size_px,
         )
         rig, pipe = p.rig, p.pipe
-        legacy = LegacyMarkerTracker(rig.camera_to_rcm, intrinsics=rig.camera.intrinsics)
+        # the baseline tracks the robot's four markers, as it did; the product's tracker also the mount's
+        # reference bead, whose correction (core/reference.py) is timed on its own
+        inner = getattr(pipe.tracker, "tracker", pipe.tracker)
+        legacy = LegacyMarkerTracker(
+            rig.camera_to_rcm, intrinsics=rig.camera.intrinsics, specs=dict(geometry.markers.specs)
+        )
         world = rig.world
         assert world is not None, "the stage costs run on the simulator"
         world.advance = timed("plant", world.advance)  # type: ignore[method-assign]
         rig.camera.latest = timed("render", rig.camera.latest)  # type: ignore[method-assign]
-        track, track_legacy = timed("tracker", pipe.tracker.track), timed("tracker_legacy", legacy.track)
+        track, track_legacy = timed("tracker", inner.track), timed("tracker_legacy", legacy.track)
 
         def both(frame):
             first, second = (track, track_legacy) if cmp["n"] % 2 else (track_legacy, track)
             cmp["n"] += 1
             a, b = first(frame), second(frame)
             new, old = (a, b) if first is track else (b, a)
-            cmp["same"] &= set(new.points_mm) == set(old.points_mm)
+            cmp["same"] &= set(new.points_mm) - {REFERENCE} == set(old.points_mm)
             for n in set(new.points_mm) & set(old.points_mm):
                 cmp["max_diff_mm"] = max(cmp["max_diff_mm"], float(np.max(np.abs(new.points_mm[n] - old.points_mm[n]))))
             return new
 
-        pipe.tracker.track = both
+        inner.track = both
+        correction = getattr(pipe.tracker, "correction", None)
+        if correction is not None:
+            correction.apply = timed("reference", correction.apply)
         pipe.estimator.update = timed("estimator", pipe.estimator.update)
         make = pipe.make_controller
 
@@ -511,7 +532,8 @@ def stage_costs(
         "thread CPU ms per call inside the console's step (ControlLoop.tick_sync) during the star run's "
         "tracking ticks; step = the whole tick including the legacy tracker's extra call; render = "
         "camera.latest() rendering on the caller's thread (the console renders on the camera's own "
-        "thread); tracker and tracker_legacy on the same frames, alternating which runs first"
+        "thread); tracker (with the reference bead) and tracker_legacy (the robot's four markers) on the "
+        "same frames, alternating which runs first; reference = the reference-marker correction"
     )
     return out
 

@@ -72,22 +72,31 @@ def collect(
 ) -> IdentificationRecord:
     """Drive the identification motion through the rig's drivers (opened, torque on, slide homed)
     and track every new camera frame. Returns the goals actually sent and the measurements."""
-    from vertip.core.tracking import MarkerTracker
+    from vertip.server.pipeline import make_tracker
 
     motion = identification_motion(geometry, rate_hz=rate_hz, scale=scale)
-    tracker = MarkerTracker(rig.camera_to_rcm, intrinsics=rig.camera.intrinsics)
+    # the control step's tracker: the fit sees the markers as the loop will (reference-corrected or not),
+    # so the model does not absorb a camera bias the loop no longer has
+    tracker = make_tracker(geometry, rig)
     rig.actuators.write_displacements(motion.q_mm[0])
     rig.slide.move_to(float(motion.h_mm[0]), 50.0)
-    t_start = now() + SETTLE_S
+    t0 = now()
+    t_start = t0 + SETTLE_S
     t_cmd, q_sent, h_sent, meas = [], [], [], []
     last_seq = -1
 
-    def grab() -> None:
+    def grab(keep: bool = True) -> None:
         nonlocal last_seq
         frame = rig.camera.latest()
         if frame is not None and frame.seq != last_seq:
             last_seq = frame.seq
-            meas.append(tracker.track(frame))
+            m = tracker.track(frame)
+            if keep:
+                meas.append(m)
+
+    for k in range(int(SETTLE_S * rate_hz)):  # while it settles: the reference correction settles too
+        wait_until(t0 + k / rate_hz)
+        grab(keep=False)
 
     n = len(motion.t_s)
     n_tail = int(round(TAIL_S * rate_hz))
