@@ -20,6 +20,8 @@ def test_doctor_emulated_passes_and_says_what_it_did(capsys):
     assert [s["id"] for s in servos] == [1, 2, 3, 4, 5, 6] and all(s["model"] == 1020 for s in servos)
     assert any("/dev/ttyUSB0 ->" in a for a in report["actions"])
     assert any("software_device" in a for a in report["actions"])
+    cam = next(c for c in report["checks"] if c["name"] == "camera")  # the example rig's mount has no bead
+    assert cam["detail"]["reference_marker"] is False and "no reference marker" in cam["summary"]
 
 
 def test_doctor_without_hardware_fails_clearly(capsys):

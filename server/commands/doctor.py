@@ -233,9 +233,17 @@ def _camera(cfg, rig):
         cam.close()
     valid = f.depth_mm[f.depth_mm > 0]
     med = float(valid.mean()) if valid.size else 0.0
+    # said explicitly: without the bead the camera calibration's bias stays in every measurement
+    ref = "reference marker on the mount" if cfg.camera.reference_marker else "no reference marker"
     return (
-        f"frame {f.color_rgb.shape[1]}x{f.color_rgb.shape[0]}, depth mean {med:.0f} mm, fx {f.intrinsics.fx:.1f}",
-        {"seq": f.seq, "depth_valid_fraction": round(valid.size / f.depth_mm.size, 3), "depth_mean_mm": med},
+        f"frame {f.color_rgb.shape[1]}x{f.color_rgb.shape[0]}, depth mean {med:.0f} mm, "
+        f"fx {f.intrinsics.fx:.1f}, {ref}",
+        {
+            "seq": f.seq,
+            "depth_valid_fraction": round(valid.size / f.depth_mm.size, 3),
+            "depth_mean_mm": med,
+            "reference_marker": cfg.camera.reference_marker,
+        },
     )
 
 
