@@ -148,11 +148,12 @@ class ReferenceCorrection:
         if not self.enabled:
             return meas
         t = float(meas.t_s)
-        p = meas.points_mm.get(REFERENCE)
-        z = None if p is None else np.asarray(p, float) - self.reference_mm
-        state = self._observe(z, t)
-        if math.isfinite(t):
+        if math.isfinite(t):  # a frame without a usable time corrects, but does not filter
+            p = meas.points_mm.get(REFERENCE)
+            state = self._observe(None if p is None else np.asarray(p, float) - self.reference_mm, t)
             self._follow(t)
+        else:
+            state = "held" if self._estimate is not None else "waiting"
         a = self._applied
         self.status = _with(self.status, state=state, offset_mm=(float(a[0]), float(a[1]), float(a[2])))
         if not meas.points_mm or not np.any(a):

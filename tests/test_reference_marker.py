@@ -91,6 +91,17 @@ def test_outliers_are_refused_and_counted():
     assert np.allclose(corr.offset_mm, held, atol=1e-3)
 
 
+def test_a_frame_without_a_usable_time_is_corrected_but_not_filtered():
+    corr = ReferenceCorrection(REF)
+    _frames(corr, 100)
+    held = corr.offset_mm
+    m = corr.apply(Measurement(t_s=float("nan"), points_mm={REFERENCE: REF + BIAS + 0.3, "seg2_tip": TIP}))
+    assert np.array_equal(corr.offset_mm, held) and np.allclose(m.points_mm["seg2_tip"], TIP - held)
+    assert corr.status.last_seen_t_s == pytest.approx(99 / 20.0)  # its time never enters (nor the status's JSON)
+    _frames(corr, 1, t0=5.0)
+    assert corr.status.state == "tracking" and np.all(np.isfinite(corr.offset_mm))
+
+
 @pytest.mark.parametrize(
     "reference, key",
     [
