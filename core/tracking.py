@@ -10,8 +10,9 @@ of the centre depth  D_i = z_i + r sqrt(1 - s_i^2);  the median of D_i is robust
 and partial occlusion by the tube (a single pixel or a plain median would sit ~0.7 r too near).
 
 Colours (OpenCV HSV, H in 0..180): seg1_tip green H 50-80, seg2_tip magenta H 140-165, tip
-markers blue H 103-127 (two blobs: tip_marker_1 is the one nearer seg2_tip, the proximal one), and
-the layout's fixed reference marker, when it has one, yellow-orange H 12-32 (core/markers.py).
+markers blue H 103-127 (two blobs: tip_marker_1 is the one nearer seg2_tip, the proximal one). The
+mount's fixed reference bead (yellow-orange H 12-32, core/markers.py) is tracked by a tracker of its
+own, a few times a second (core/reference.py), so it never widens the robot's region of interest.
 Θ = angle between marker_1 -> marker_2 and +z (Section IV-A): :func:`tip_angle_from_markers_deg`.
 """
 
@@ -23,7 +24,7 @@ import cv2
 import numpy as np
 
 from .errors import InvalidInputError
-from .markers import DEFAULT_MARKER_LAYOUT, REFERENCE, MarkerSpec
+from .markers import DEFAULT_MARKER_LAYOUT, MarkerSpec
 from .types import Frame, Intrinsics, Measurement
 
 # a colour's mask cropped to its pixels: (x, y) offset in the image (px) and the mask
@@ -220,10 +221,7 @@ class MarkerTracker:
 
         groups = sorted(self._groups.items(), key=lambda g: len(g[1]))
         rois = {g: self._roi(names, w_img, h_img) for g, names in groups}
-        # the fixed reference sits away from the robot: its small ROI is converted on its own, not
-        # by widening the robot's union box (its pixels would be paid for every frame)
-        apart = {g for g, names in groups if names == [REFERENCE]}
-        rv = [b for g, b in rois.items() if g not in apart] or list(rois.values())
+        rv = list(rois.values())
         ux0, uy0 = min(b[0] for b in rv), min(b[1] for b in rv)
         ux1, uy1 = max(b[2] for b in rv), max(b[3] for b in rv)
         hsv_union = cv2.cvtColor(rgb[uy0:uy1, ux0:ux1], cv2.COLOR_RGB2HSV)  # one conversion per frame
@@ -235,12 +233,7 @@ class MarkerTracker:
         for group, names in groups:
             x0, y0, x1, y1 = rois[group]
             full = (x1 - x0) * (y1 - y0) >= w_img * h_img
-            if full:
-                hsv = hsv_full()
-            elif group in apart and not (ux0 <= x0 and uy0 <= y0 and x1 <= ux1 and y1 <= uy1):
-                hsv = cv2.cvtColor(rgb[y0:y1, x0:x1], cv2.COLOR_RGB2HSV)
-            else:
-                hsv = hsv_union[y0 - uy0 : y1 - uy0, x0 - ux0 : x1 - ux0]
+            hsv = hsv_full() if full else hsv_union[y0 - uy0 : y1 - uy0, x0 - ux0 : x1 - ux0]
             boxes.append(_colour_box(hsv, self.specs[names[0]], x0, y0))
             fulls.append(full)
         labelled = _label_boxes(boxes)

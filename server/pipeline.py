@@ -40,11 +40,15 @@ def make_tracker(geometry: RobotGeometry, rig: Any) -> Any:
     from vertip.core.reference import ReferenceCorrection, ReferencedTracker
     from vertip.core.tracking import MarkerTracker
 
+    h, k = _camera_to_rcm(rig), rig.camera.intrinsics
+    robot = MarkerTracker(h, intrinsics=k, specs=dict(geometry.markers.specs))
     # the layout says where the reference sits, the rig whether its mount carries one
     ref = geometry.markers.reference if getattr(rig, "reference_marker", False) else None
-    specs = {n: s for n, s in geometry.markers.spec_dict().items() if ref is not None or n != REFERENCE}
-    markers = MarkerTracker(_camera_to_rcm(rig), intrinsics=rig.camera.intrinsics, specs=specs)
-    return ReferencedTracker(markers, None if ref is None else ReferenceCorrection(ref.position_mm))
+    if ref is None:
+        return ReferencedTracker(robot)
+    # its own region of interest, tight: the bead does not move (a full-frame search finds it if lost)
+    bead = MarkerTracker(h, intrinsics=k, specs={REFERENCE: ref.spec}, roi_margin_px=8)
+    return ReferencedTracker(robot, ReferenceCorrection(ref.position_mm), bead)
 
 
 def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:

@@ -16,7 +16,7 @@ from vertip.core.tracking import MarkerTracker
 from vertip.core.types import D435_640x480, Measurement
 from vertip.drivers.hwconfig import RealSenseConfig, build
 from vertip.drivers.sim import make_sim_rig
-from vertip.server.pipeline import default_pipeline
+from vertip.server.pipeline import default_pipeline, make_tracker
 from vertip.server.states import Request
 
 REF = np.asarray(G.markers.reference.position_mm)
@@ -150,10 +150,10 @@ def test_a_hardware_rig_without_the_reference_says_so():
     rig = SimpleNamespace(camera=SimpleNamespace(intrinsics=D435_640x480), camera_to_rcm=np.eye(4))
     rig.reference_marker = False  # HardwareRig's default: [camera] reference_marker = false
     pipe = default_pipeline(G, rig)
-    assert REFERENCE not in pipe.tracker.tracker.specs
+    assert pipe.tracker.reference_tracker is None and pipe.tracker.correction is None
     assert reference_status(pipe.tracker)["state"] == NO_REFERENCE
     rig.reference_marker = True
-    assert REFERENCE in default_pipeline(G, rig).tracker.tracker.specs
+    assert REFERENCE in default_pipeline(G, rig).tracker.reference_tracker.specs
 
 
 def _biases_mm(tmp_path, geometry) -> tuple[float, float, dict]:
@@ -180,7 +180,7 @@ def _biases_mm(tmp_path, geometry) -> tuple[float, float, dict]:
 def test_on_the_product_step_the_true_tip_loses_the_calibration_bias(tmp_path):
     seen, err, status = _biases_mm(tmp_path / "a", G)
     seen0, err0, status0 = _biases_mm(tmp_path / "b", G.replace(markers=layout_from_dict({"reference": None})))
-    assert status["state"] == "tracking" and status["frames"] > 200
+    assert status["state"] == "tracking" and status["frames"] > 60  # 5 looks a second
     assert status0["state"] == NO_REFERENCE
     assert seen0 > 0.25  # the calibration's bias (0.36 mm here), invisible to the loop
     assert seen < 0.12  # what stays (0.05): the rotation over the tip's ~105 mm from the bead, and noise
@@ -194,17 +194,26 @@ class _Clock:
         return self.t
 
 
-def test_tracking_the_reference_leaves_the_robot_markers_as_they_were():
-    """The bead has its own colour and region of interest: the robot's markers come out the same to the bit."""
+def test_the_bead_is_looked_at_5_times_a_second_and_the_robot_markers_are_as_they_were():
+    """The bead has a tracker of its own, run every 0.2 s of frame time: the robot's tracker is the one of a
+    rig without a bead (to the bit), and every frame is corrected with the offset in use."""
     clock = _Clock()
     rig = make_sim_rig(G, scenario="paper", seed=3, clock=clock, with_endoscope=False)
     rig.open_all()
-    with_ref = MarkerTracker(rig.camera_to_rcm, specs=G.markers.spec_dict())
+    tracker = make_tracker(G, rig)
     robot_only = MarkerTracker(rig.camera_to_rcm, specs=dict(G.markers.specs))
-    for _ in range(10):  # the first frame searches in full, the next ones in the regions of interest
+    beads = []
+    for _ in range(60):  # 3 s of 20 fps frames
         clock.t += 0.05
         frame = rig.camera.latest()
-        a, b = with_ref.track(frame), robot_only.track(frame)
-        assert REFERENCE in a.points_mm and set(a.points_mm) - {REFERENCE} == set(b.points_mm)
-        assert all(np.array_equal(a.points_mm[n], b.points_mm[n]) for n in b.points_mm)
-        assert np.linalg.norm(a.points_mm[REFERENCE] - REF) < 1.5  # the calibration's error and noise
+        plain = robot_only.track(frame)
+        raw = tracker.tracker.track(frame)
+        assert set(raw.points_mm) == set(plain.points_mm)
+        assert all(np.array_equal(raw.points_mm[n], plain.points_mm[n]) for n in plain.points_mm)
+        out = tracker.refer(frame, raw)
+        off = tracker.correction.offset_mm
+        assert all(np.allclose(out.points_mm[n], plain.points_mm[n] - off) for n in plain.points_mm)
+        if REFERENCE in out.points_mm:
+            beads.append(out.points_mm[REFERENCE])
+    assert 14 <= tracker.looks <= 15 and len(beads) == tracker.looks  # a dropped frame may shift one
+    assert np.linalg.norm(np.mean(beads[-5:], axis=0) - REF) < 0.2  # corrected: the bead where it is

@@ -20,7 +20,6 @@ import numpy as np
 
 from vertip.core.config import DEFAULT_GEOMETRY, RobotGeometry
 from vertip.core.control import ControllerConfig, TipController
-from vertip.core.markers import REFERENCE
 from vertip.core.metrics import PAPER_TABLE_I, PAPER_TABLE_II, percentile, rmse_table
 from vertip.core.trajectories import PAPER_DURATIONS_S, Trajectory, make_trajectory
 from vertip.drivers.sim import make_sim_rig
@@ -461,8 +460,8 @@ def stage_costs(
             camera_size_px=camera_size_px,
         )
         rig, pipe = p.rig, p.pipe
-        # the baseline tracks the robot's four markers, as it did; the product's tracker also the mount's
-        # reference bead, whose correction (core/reference.py) is timed on its own
+        # the robot's tracker against the baseline (both the four robot markers); the reference stage (the
+        # mount's bead looked at a few times a second, the correction on every frame) timed on its own
         inner = getattr(pipe.tracker, "tracker", pipe.tracker)
         legacy = LegacyMarkerTracker(
             rig.camera_to_rcm, intrinsics=rig.camera.intrinsics, specs=dict(geometry.markers.specs)
@@ -478,15 +477,14 @@ def stage_costs(
             cmp["n"] += 1
             a, b = first(frame), second(frame)
             new, old = (a, b) if first is track else (b, a)
-            cmp["same"] &= set(new.points_mm) - {REFERENCE} == set(old.points_mm)
+            cmp["same"] &= set(new.points_mm) == set(old.points_mm)
             for n in set(new.points_mm) & set(old.points_mm):
                 cmp["max_diff_mm"] = max(cmp["max_diff_mm"], float(np.max(np.abs(new.points_mm[n] - old.points_mm[n]))))
             return new
 
         inner.track = both
-        correction = getattr(pipe.tracker, "correction", None)
-        if correction is not None:
-            correction.apply = timed("reference", correction.apply)
+        if hasattr(pipe.tracker, "refer"):
+            pipe.tracker.refer = timed("reference", pipe.tracker.refer)
         pipe.estimator.update = timed("estimator", pipe.estimator.update)
         make = pipe.make_controller
 
@@ -532,8 +530,8 @@ def stage_costs(
         "thread CPU ms per call inside the console's step (ControlLoop.tick_sync) during the star run's "
         "tracking ticks; step = the whole tick including the legacy tracker's extra call; render = "
         "camera.latest() rendering on the caller's thread (the console renders on the camera's own "
-        "thread); tracker (with the reference bead) and tracker_legacy (the robot's four markers) on the "
-        "same frames, alternating which runs first; reference = the reference-marker correction"
+        "thread); tracker and tracker_legacy (the robot's four markers) on the same frames, alternating which "
+        "runs first; reference = the reference-marker stage (the bead at 5 Hz, the correction every frame)"
     )
     return out
 
