@@ -10,7 +10,9 @@ of the centre depth  D_i = z_i + r sqrt(1 - s_i^2);  the median of D_i is robust
 and partial occlusion by the tube (a single pixel or a plain median would sit ~0.7 r too near).
 
 Colours (OpenCV HSV, H in 0..180): seg1_tip green H 50-80, seg2_tip magenta H 140-165, tip
-markers blue H 103-127 (two blobs: tip_marker_1 is the one nearer seg2_tip, the proximal one).
+markers blue H 103-127 (two blobs: tip_marker_1 is the one nearer seg2_tip, the proximal one). The
+mount's fixed reference bead (yellow-orange H 12-32, core/markers.py) is tracked by a tracker of its
+own, a few times a second (core/reference.py), so it never widens the robot's region of interest.
 Θ = angle between marker_1 -> marker_2 and +z (Section IV-A): :func:`tip_angle_from_markers_deg`.
 """
 

@@ -20,23 +20,44 @@ class Pipeline:
     """The perception-estimation-control chain a loop runs: tracker, estimator, controller factory, camera-to-RCM
     transform (4x4, mm) and the dynamics shown in status."""
 
-    tracker: Any  # .track(frame) -> Measurement
+    tracker: Any  # .track(frame) -> Measurement (the default: marker tracker -> reference correction)
     estimator: Any  # .update(meas | None, now_s) -> TipState ; .reset(...) optional
     make_controller: Callable[[str], Any]  # mode "closed"|"open" -> obj with .reset(psi, h), .update(...)
     camera_to_rcm: np.ndarray | None = None
     dynamics: dict | None = None  # the identified dynamics the default law uses (shown in status)
 
 
-def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:
-    """The default pipeline: core's marker tracker, tip estimator and tip controller."""
-    from vertip.core.control import ControllerConfig, TipController
-    from vertip.core.estimation import TipEstimator
+def _camera_to_rcm(rig: Any) -> np.ndarray:
+    h = getattr(rig, "camera_to_rcm", None)
+    return np.asarray(h if h is not None else np.eye(4), float)
+
+
+def make_tracker(geometry: RobotGeometry, rig: Any) -> Any:
+    """What the estimator is fed on ``rig``: core's marker tracker, then the reference-marker correction when the
+    layout has a reference and the rig's mount carries it (else its status reads "no reference marker"). The
+    control step and the dynamics identification both measure through it (one bias, or none, for both)."""
+    from vertip.core.markers import REFERENCE
+    from vertip.core.reference import ReferenceCorrection, ReferencedTracker
     from vertip.core.tracking import MarkerTracker
 
-    h = np.asarray(
-        getattr(rig, "camera_to_rcm", None) if getattr(rig, "camera_to_rcm", None) is not None else np.eye(4), float
-    )
-    tracker = MarkerTracker(h, intrinsics=rig.camera.intrinsics, specs=geometry.markers.spec_dict())
+    h, k = _camera_to_rcm(rig), rig.camera.intrinsics
+    robot = MarkerTracker(h, intrinsics=k, specs=dict(geometry.markers.specs))
+    # the layout says where the reference sits, the rig whether its mount carries one
+    ref = geometry.markers.reference if getattr(rig, "reference_marker", False) else None
+    if ref is None:
+        return ReferencedTracker(robot)
+    # its own region of interest, tight: the bead does not move (a full-frame search finds it if lost)
+    bead = MarkerTracker(h, intrinsics=k, specs={REFERENCE: ref.spec}, roi_margin_px=8)
+    return ReferencedTracker(robot, ReferenceCorrection(ref.position_mm), bead)
+
+
+def default_pipeline(geometry: RobotGeometry, rig: Any, dynamics: Any = None) -> Pipeline:
+    """The default pipeline: :func:`make_tracker`, tip estimator and tip controller."""
+    from vertip.core.control import ControllerConfig, TipController
+    from vertip.core.estimation import TipEstimator
+
+    h = _camera_to_rcm(rig)
+    tracker = make_tracker(geometry, rig)
     estimator = TipEstimator(geometry)
 
     if dynamics is not None:  # identified robot: the default law's model and compensation from the file
