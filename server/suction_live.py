@@ -37,6 +37,7 @@ PERIOD_S = 0.05  # the strategy's tick (its dwell and pulse bookkeeping counts t
 FLOOR_MARGIN_MM = 1.0
 SEEN_WITHIN_S = 10.0  # the run must show in the loop's snapshot by then
 EVENTS_SENT = 16  # the newest decisions each target carries (the step records each once)
+RECENT_SHOWN = 5  # the newest decisions the console's status shows
 
 
 def live_config(geometry: Any, body: Any) -> LiveConfig:
@@ -104,6 +105,7 @@ class LiveSuction:
     ):
         self.loop, self.hub, self.strategy, self.run_id = loop, hub, strategy, run_id
         self.clock, self.period_s = clock, float(period_s)
+        self.started_s = clock()  # the strategy's events are stamped on this clock (step's ``now``)
         self.ended: str | None = None
         self.observed = 0  # measurements fed to the strategy
         self.last_target: TargetInput | None = None
@@ -139,9 +141,19 @@ class LiveSuction:
             "cleared": bool(s.cleared),
             "decisions": len(s.events),
             "last_decision": None if not s.events else dict(s.events[-1]),
+            # the page lists these, newest last; t_s on the strategy's clock, t_run_s since this session began
+            "recent": [{**e, "t_run_s": round(e["t_s"] - self.started_s, 3)} for e in s.events[-RECENT_SHOWN:]],
             "ended": self.ended,
             "error": self.error,
         }
+
+    def _why_ended(self) -> str:
+        """'the run ended (aborted)': its state from the loop, when it knows it."""
+        try:
+            info = self.loop.run_info(self.run_id) or {}
+        except Exception:  # (a pipe call on `serve`: the reason is only for the operator)
+            info = {}
+        return f"the run ended ({info['state']})" if info.get("state") else "the run ended"
 
     def _run_now(self) -> tuple[bool, bool]:
         """(the run is the loop's active one, the loop is RUNNING it)."""
@@ -185,7 +197,7 @@ class LiveSuction:
             mine, running = self._run_now()
             seen = seen or mine
             if seen and not mine:
-                self.end("the run ended")
+                self.end(self._why_ended())
                 return
             if not seen and t0 - started > SEEN_WITHIN_S:
                 self.end(f"run {self.run_id} never showed as running", "warning")

@@ -146,6 +146,9 @@ def test_a_live_run_on_the_console_step_drains_the_pool_and_ends_on_the_measured
     g = truth["grading"]  # the true tip: pumping with the opening in the blood, never on the tissue
     assert g["contacts"] == 0 and g["immersed_s"] >= 0.9 * g["pump_on_s"] > 0, g
     assert s.state == "READY" and not s.loop.pump_on
+    st = live.status()  # what the page shows: the decisions in run time, the clear last
+    assert st["cleared"] and st["recent"][-1]["kind"] == "clear", st
+    assert 0.0 < st["recent"][-1]["t_run_s"] <= info["t_s"] + 1.0, (st["recent"], info["t_s"])
 
 
 def test_the_start_refuses_what_the_live_strategy_cannot_do_with_a_422_naming_the_field(tmp_path, monkeypatch):

@@ -14,7 +14,10 @@ def test_the_continuous_checkbox_and_the_replan_count_replace_the_proposal(brows
     page.goto(console.url, wait_until="domcontentloaded")
     box = page.locator("#suction-continuous")
     assert box.get_attribute("type") == "checkbox" and not box.is_checked()
-    assert "Continuous (re-plan until clear)" in page.locator("label:has(#suction-continuous)").inner_text()
+    label = page.locator("label:has(#suction-continuous)")
+    assert "Keep watching after clear" in label.inner_text()  # live drain, the default strategy
+    page.check('input[name="suction-strategy"][value="path"]')
+    assert "Continuous (re-plan until clear)" in label.inner_text()
     r = page.evaluate("""async () => {
       const { mountSuctionLive } = await import("/static/suction_live.js");
       const root = document.createElement("div");

@@ -75,6 +75,7 @@ export function mountLiveEndoscope(root) {
     try {
       const s = await api("/api/endoscope/status");
       after.update(s);
+      document.dispatchEvent(new CustomEvent("vertip:endoscope-status", { detail: s }));  // suction.js: live progress
       const m = s.measurement;
       const fps = s.fps_sent == null ? "—" : s.fps_sent.toFixed(1);
       info.textContent = (m ? `blood ${m.area_mm2.toFixed(0)} mm² · remaining ${(100 * m.remaining_fraction).toFixed(0)} %`

@@ -239,13 +239,46 @@ export function initSuction(app) {
   }
 
   // ---- run -----------------------------------------------------------------------------
+  // "live" (the default): the server's drain strategy decides on the live measurement, no plan;
+  // "path": the plan above
+  const strategy = () => (document.querySelector('input[name="suction-strategy"]:checked') || {}).value || "live";
+  const CONTINUOUS = {
+    live: ["Keep watching after clear",
+      "once the field is measured clear, keep watching and drain new bleeding until the time limit; abort or pause ends it"],
+    path: ["Continuous (re-plan until clear)",
+      "when a run ends with blood left or outside its plan, re-plan on the live view and go on until the field is clear; abort or pause ends it"],
+  };
+  function showStrategy() {
+    const st = strategy();
+    $("live-opts").hidden = st !== "live";
+    $("suction-continuous-text").textContent = CONTINUOUS[st][0];
+    $("suction-continuous-label").title = CONTINUOUS[st][1];
+    gates();
+  }
+  for (const r of document.querySelectorAll('input[name="suction-strategy"]')) r.addEventListener("change", showStrategy);
+
   $("btn-suction-start").addEventListener("click", async () => {
-    const flow = Number($("flow").value);
-    const r = await app.call("Start suction", () => app.api.post("/api/suction/start",
-      { plan_id: S.planId, flow_ml_min: flow, origin: "browser", continuous: $("suction-continuous").checked },
-      { timeoutMs: 10000 }));
+    const st = strategy();
+    const body = { strategy: st, flow_ml_min: Number($("flow").value), origin: "browser",
+      continuous: $("suction-continuous").checked };
+    if (st === "path") body.plan_id = S.planId;
+    else body.t_max_s = Number($("live-tmax").value);
+    // the field before a live run is the live view's frame (a path run's is the planned image)
+    const before = st === "live" ? await liveFrame() : view.image;
+    const r = await app.call("Start suction", () => app.api.post("/api/suction/start", body, { timeoutMs: 20000 }));
     // (the server logs the run start itself)
-    if (r) { S.runId = r.run_id; S.runRecording = r.recording_id || null; S.runImage = view.image; S.runSeen = false; }
+    if (r) {
+      S.runId = r.run_id; S.runRecording = r.recording_id || null; S.runImage = before; S.runSeen = false;
+      S.runStrategy = st; S.runRemoved = null;
+    }
+  });
+  async function liveFrame() {
+    try { return await createImageBitmap(await app.api.blob("/api/endoscope/frame.jpg")); } catch { return null; }
+  }
+  // the live view's status poll (live_endoscope.js): a live run's progress is the blood measured removed
+  document.addEventListener("vertip:endoscope-status", (e) => {
+    const m = e.detail && e.detail.measurement;
+    S.runRemoved = m && Number.isFinite(m.remaining_fraction) ? Math.max(0, 1 - m.remaining_fraction) : null;
   });
   const pause = () => app.command("/api/pause", "Pause");
   const resume = () => app.command("/api/resume", "Resume");
@@ -262,15 +295,15 @@ export function initSuction(app) {
     fileLabel.classList.toggle("disabled", !!img);
     fileLabel.title = img ? `Choose image: ${img}` : "";
     $("calib-file").disabled = !!img;
-    const noPlan = !S.imageId ? "load or capture an image, then pick a region" : !S.calibrated ? NOT_CALIBRATED :
-      !S.planId ? "pick a region to plan a path first" : null;
+    const noPlan = strategy() === "live" ? null : !S.imageId ? "load or capture an image, then pick a region" :
+      !S.calibrated ? NOT_CALIBRATED : !S.planId ? "pick a region to plan a path first (or choose live drain)" : null;
     const r = app.gate($("btn-suction-start"), "run", app.why("run") || noPlan);
     app.gate($("btn-pause"), "pause"); app.gate($("btn-resume"), "resume");
     app.gate($("btn-pause-2"), "pause"); app.gate($("btn-resume-2"), "resume");
     $("suction-why").textContent = r ? `Start suction: ${r}` : "";
   }
   app.on("gates", () => { gates(); renderCalib(); });
-  gates();
+  showStrategy();
   renderCalib();
 
   app.on("tick", (m) => {
@@ -284,7 +317,9 @@ export function initSuction(app) {
     const bar = $("suction-progress");
     const mine = run && (run.kind === "suction" || (S.runId && run.run_id === S.runId));
     bar.hidden = !mine;
-    if (mine) bar.value = run.progress || 0;
+    const live = mine && S.runStrategy === "live" && run.run_id === S.runId;
+    if (mine) bar.value = live ? S.runRemoved || 0 : run.progress || 0;  // live: no path to be along
+    bar.title = live ? "blood removed (measured on the live view)" : "progress along the planned path";
     if (mine && S.runId && run.run_id === S.runId) S.runSeen = true;
     else if (S.runId && S.runSeen && !mine) suctionEnded(S.runId);
   });

@@ -1,4 +1,5 @@
-// After a suction run: its summary (removed fraction, time, volume, immersion), and the re-plan
+// A live drain run's status (what it measured removed, its newest decisions, why it ended), and
+// after a suction run: its summary (removed fraction, time, volume, immersion), and the re-plan
 // the server proposes when the measured blood departs from the plan (accept / ignore); while
 // continuous suction re-plans on its own, its count instead of the proposal. Mounted
 // by live_endoscope.js under the live view and fed its status poll (GET /api/endoscope/status);
@@ -35,7 +36,8 @@ export function mountSuctionLive(root, api) {
   // proposal from the server replaces at any poll
   const flow = el("div", { id: "replan-flow", class: "row wrap", hidden: "" });
   const cont = el("div", { id: "continuous-status", class: "muted", "aria-live": "polite", hidden: "" });
-  root.append(summary, cont, proposal, flow);
+  const live = el("div", { id: "live-suction", hidden: "" });
+  root.append(live, summary, cont, proposal, flow);
   const dismissed = new Set();
   let shownFor = null, asking = false, current = null;
 
@@ -83,8 +85,27 @@ export function mountSuctionLive(root, api) {
     proposal.hidden = false;
   }
 
+  // a live drain run: what it measures and decides, while it runs and after it ended
+  function renderLive(l, m, active) {
+    live.hidden = !l;
+    if (!l) return;
+    const removed = m && m.remaining_fraction != null ? Math.max(0, 1 - m.remaining_fraction) : null;
+    const state = l.active ? (active ? "draining" : "starting") : l.cleared ? "ended, field measured clear" : `ended: ${l.ended}`;
+    const head = el("p", { id: "live-suction-status", class: "mono" },
+      `live drain ${l.run_id} · ${state} · blood removed ${pct(removed)}` +
+      (m ? ` · ${num(m.area_mm2, 0, " mm²")} left` : "") + ` · ${l.decisions} decision${l.decisions === 1 ? "" : "s"}`);
+    const bar = el("progress", { id: "live-suction-removed", max: "1", "aria-label": "blood removed (measured)" });
+    bar.value = removed == null ? 0 : removed;
+    const list = el("ol", { id: "live-suction-decisions", class: "mono decisions" });
+    for (const d of l.recent || []) {
+      list.append(el("li", { value: String(d.n) }, `${num(d.t_run_s, 1, " s")} ${d.kind}: ${d.message}`));
+    }
+    live.replaceChildren(head, bar, list);
+  }
+
   return {
     update(status) {
+      renderLive(status.live, status.measurement, status.run_active && status.live && status.live.run_id === status.run_id);
       const c = status.continuous;
       cont.hidden = !c;
       if (c) cont.textContent = c.active ? `continuous: ${c.replans} re-plan${c.replans === 1 ? "" : "s"} (${c.phase})`

@@ -104,9 +104,11 @@ async def frame(c: AppContext = Depends(ctx)):
 
 @router.get("/status", dependencies=[Depends(require_token)])
 async def status(c: AppContext = Depends(ctx)):
-    """Endoscope stream statistics: sequence, target and sent frame rates (fps), encode latency. 404 without an
+    """Endoscope stream statistics: sequence, target and sent frame rates (fps), encode latency; the continuous and
+    the live suction sessions (``live``: its decisions, cleared, why it ended; null if none started). 404 without an
     endoscope."""
     _has_endoscope(c)
     from vertip.server.suction_continuous import continuous_status
+    from vertip.server.suction_live import live_status
 
-    return {**hub_of(c).stats(), "continuous": continuous_status(c)}
+    return {**hub_of(c).stats(), "continuous": continuous_status(c), "live": live_status(c)}
