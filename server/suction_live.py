@@ -35,6 +35,7 @@ from vertip.server.runs import RunSpec
 PERIOD_S = 0.05  # the strategy's tick (its dwell and pulse bookkeeping counts these)
 # the tip's tracking error on the console (~0.5 mm) is the bench plant's floor margin: keep twice that
 FLOOR_MARGIN_MM = 1.0
+XY_ERROR_MM = 0.7  # ... and it stands up to ~0.7 mm beside its target in x, y: over a slope, the floor beside counts
 SEEN_WITHIN_S = 10.0  # the run must show in the loop's snapshot by then
 EVENTS_SENT = 16  # the newest decisions each target carries (the step records each once)
 RECENT_SHOWN = 5  # the newest decisions the console's status shows
@@ -45,6 +46,7 @@ def live_config(geometry: Any, body: Any) -> LiveConfig:
     tick; the run's t_max; continuous: keep watching after the field is clear."""
     kw: dict[str, Any] = {"dt_s": PERIOD_S, "footprint_mm": float(geometry.suction_channel_mm)}
     kw["floor_margin_mm"] = FLOOR_MARGIN_MM
+    kw["xy_error_mm"] = XY_ERROR_MM
     kw["continuous"] = bool(body.continuous)
     kw["t_max_s"] = float(body.t_max_s)
     if body.flow_ml_min is not None:

@@ -121,3 +121,40 @@ def test_once_clear_a_film_gathering_again_is_not_bleeding_again_deep_blood_is()
     assert s.cleared and s.events[-1]["kind"] == "clear"
     s.observe(mon.update(rgb, 1.2), rgb, 1.2, None)
     assert not s.cleared and s.events[-1]["kind"] == "drain" and "bleeding again" in s.events[-1]["message"]
+
+
+def test_cleared_it_holds_where_its_last_target_was_at_a_height_over_the_tissue_there():
+    """Cleared (continuous): the target stays at the last target's (x, y) however the measured tip
+    wanders (it followed the tip: the tracking error walked it into the container's wall on the
+    console), lifted to the travel height over the tissue there (not the field's highest tissue,
+    the wall: out of the rig's reach)."""
+    field = bowl_field()
+    s, mon, rgb = strategy_on(field, continuous=True)
+    s.observe(mon.update(rgb, 0.0), rgb, 0.0, None)
+    xy = s.track.xy.copy()
+    s.command(0.05, np.r_[xy, Z - 5.0], 0.05)  # on its target
+    dry = FieldRenderer(field, HOM, SIZE).render(np.zeros_like(field.depth_mm), None)
+    s.observe(mon.update(dry, 0.4), dry, 0.4, np.r_[xy, Z - 5.0])
+    assert s.cleared and not s.done
+    here = max(field.floor_mm[s.foot_cells(xy)].max(), 0.0)
+    for k, off in enumerate(([0.0, 0.0], [1.5, 0.0], [3.0, 1.0], [4.5, 2.0])):  # the tip drifts off
+        cmd = s.command(0.45 + 0.05 * k, np.r_[xy + off, Z - 5.0], 0.05)
+        assert not cmd.pump_on
+        assert np.allclose(cmd.target_mm[:2], xy), (off, cmd.target_mm)
+        assert Z - here - 1.0 > cmd.target_mm[2] >= Z - max(s.lift_elev, here + 1.5) - 1e-6, cmd.target_mm
+
+
+def test_on_a_slope_the_floor_margin_holds_over_the_opening_widened_by_the_tips_xy_error():
+    """A tip that stands xy_error_mm beside its target over a slope meets the higher tissue there:
+    the floor is the highest tissue under the opening widened by that error, less the margin."""
+    field = bowl_field()
+    s, mon, rgb = strategy_on(field, xy_error_mm=1.0, floor_margin_mm=1.0)
+    s.observe(mon.update(rgb, 0.0), rgb, 0.0, None)
+    from vertip.core.suction.live_targets import Dwell
+
+    xy = np.array([25.0, -3.0])  # on the bowl's side: 0.4 mm rise per mm in x
+    s.track = Dwell(xy, s.t)
+    cmd = s.command(0.05, np.r_[xy, Z - 10.0], 0.05)
+    xs, ys = field.cell_centres_mm()
+    near = np.hypot(xs[None, :] - xy[0], ys[:, None] - xy[1]) <= 0.5 * s.cfg.footprint_mm + 1.0
+    assert cmd.target_mm[2] <= Z - float(field.floor_mm[near].max()) - 1.0 + 1e-6, cmd.target_mm

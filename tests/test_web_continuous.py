@@ -15,9 +15,11 @@ def test_the_continuous_checkbox_and_the_replan_count_replace_the_proposal(brows
     box = page.locator("#suction-continuous")
     assert box.get_attribute("type") == "checkbox" and not box.is_checked()
     label = page.locator("label:has(#suction-continuous)")
-    assert "Keep watching after clear" in label.inner_text()  # live drain, the default strategy
+    assert label.inner_text().strip() == "keep watching"  # live drain, the default strategy
+    assert "drain new bleeding until the time limit" in label.get_attribute("title")
     page.check('input[name="suction-strategy"][value="path"]')
-    assert "Continuous (re-plan until clear)" in label.inner_text()
+    assert label.inner_text().strip() == "continuous"
+    assert "re-plan on the live view and go on until the field is clear" in label.get_attribute("title")
     r = page.evaluate("""async () => {
       const { mountSuctionLive } = await import("/static/suction_live.js");
       const root = document.createElement("div");

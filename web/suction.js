@@ -243,16 +243,16 @@ export function initSuction(app) {
   // "path": the plan above
   const strategy = () => (document.querySelector('input[name="suction-strategy"]:checked') || {}).value || "live";
   const CONTINUOUS = {
-    live: ["Keep watching after clear",
+    live: ["keep watching",
       "once the field is measured clear, keep watching and drain new bleeding until the time limit; abort or pause ends it"],
-    path: ["Continuous (re-plan until clear)",
+    path: ["continuous",
       "when a run ends with blood left or outside its plan, re-plan on the live view and go on until the field is clear; abort or pause ends it"],
   };
   function showStrategy() {
     const st = strategy();
     $("live-opts").hidden = st !== "live";
     $("suction-continuous-text").textContent = CONTINUOUS[st][0];
-    $("suction-continuous-label").title = CONTINUOUS[st][1];
+    $("suction-continuous-label").title = CONTINUOUS[st][1];  // (short on the bar: it holds the main action)
     gates();
   }
   for (const r of document.querySelectorAll('input[name="suction-strategy"]')) r.addEventListener("change", showStrategy);

@@ -15,6 +15,7 @@ class LiveConfig:
     flow_ml_min: float = 80.0
     depth_mm: float = 1.0  # planned immersion under the surface
     floor_margin_mm: float = 0.5
+    xy_error_mm: float = 0.0  # the tip's xy tracking error: the floor is the tissue under the opening widened by this
     assumed_height_mm: float = 3.0  # the paper's open-loop schedule: liquid height at the start
     stop_when_cleared: float = 0.98
     continuous: bool = True

@@ -94,17 +94,26 @@ def command(s: LiveStrategy, dt_s: float) -> tuple[np.ndarray | None, bool]:
     cfg, t, tip, track, z0 = s.cfg, s.t, s.tip, s.track, s.z0
     lift_elev = float(s.tissue.max()) if s.lift_elev is None else s.lift_elev
     if track is None:
-        target = tip
-        if target is not None and s.cleared:  # hold lifted above the field
-            target = np.r_[target[:2], z0 - float(s.tissue.max()) - 2.0]
-        return target, False
+        if tip is None:
+            return None, False
+        # hold where the last target was (following the measured tip let it drift: the tracking
+        # error moved the target, which moved the tip, into the container's wall), lifted to the
+        # travel height over the tissue there, which the rig can reach (the field's highest tissue,
+        # the wall, it cannot: the reference went out of reach and the tip swung)
+        xy = tip[:2].copy() if s.last_xy is None else s.last_xy
+        here = float(s.tissue[s.foot_cells(xy, cfg.xy_error_mm)].max()) + 1.5
+        z = z0 - max(lift_elev, here) if s.cleared else float(tip[2])
+        return np.r_[xy, z], False
     xy, _z_open, sucking, _ = track.at(t)
     # level following on the measured surface; the tip lags, so clear the tissue under where it
     # is and where it heads as well as under the target
     ahead = track.at(t + cfg.tip_tau_s)[0]
     spots = [xy, ahead] if tip is None else [xy, ahead, tip[:2]]
     local = max(float(s.tissue[s.foot_cells(p)].max()) for p in spots)
-    floor_z = z0 - local - cfg.floor_margin_mm
+    # the floor over the opening widened by the tip's xy error: on a slope the tissue beside the
+    # target is higher, and a tip 0.5 mm off at the floor margin touched it
+    local_err = max(float(s.tissue[s.foot_cells(p, cfg.xy_error_mm)].max()) for p in spots)
+    floor_z = z0 - local_err - cfg.floor_margin_mm
     s_now = s.surf.now()
     depth_est = -math.inf if s_now is None else s_now - local
     on_xy = tip is not None and float(np.linalg.norm(tip[:2] - xy)) < cfg.gate_xy_mm
@@ -128,19 +137,28 @@ def command(s: LiveStrategy, dt_s: float) -> tuple[np.ndarray | None, bool]:
             track.shallow_ticks += 1
         if pump:
             s.last_pulse_s = t
-    if isinstance(track, Dwell) and not on_xy and tip is not None:
-        # on the way to a dwell: up first, then across, clear of the tissue along the way
-        way = [tip[:2] + a * (xy - tip[:2]) for a in np.linspace(0.0, 1.0, 12)]
-        over_way = max(float(s.tissue[s.foot_cells(p)].max()) for p in way) + 1.5
+    travel = (not on_xy) if isinstance(track, Dwell) else not sucking  # (a sweep's lead-in or a gap in its path)
+    if travel and tip is not None:
+        # on the way to a dwell or a path: up first, then across, clear of the tissue along the way
+        # (a sweep's lead-in crossed the ridge between two pools at the travel height, under the ridge);
+        # a path's target moves on: look 1 s ahead along it
+        far = xy if isinstance(track, Dwell) else track.at(t + 1.0)[0]
+        a = np.linspace(0.0, 1.0, 12)[:, None]
+        way = np.vstack([tip[:2] + a * (xy - tip[:2]), xy + a * (far - xy)])
+        over_way = max(float(s.tissue[s.foot_cells(p, cfg.xy_error_mm)].max()) for p in way) + 1.5
         z = z0 - max(lift_elev, over_way)
         if tip[2] > z + 0.3 and tip[2] > z0 - over_way:  # not up yet, nor clear of the tissue on the way
             if tip[2] < s.rise[0] - 0.05:  # still rising
                 s.rise = (float(tip[2]), t)
             if t - s.rise[1] < cfg.rise_stall_s:
-                xy = tip[:2].copy()
+                # straight up from where the rise began (re-reading the noisy tip each tick walked
+                # the target sideways, on a slope into the tissue)
+                if s.rise_xy is None or float(np.linalg.norm(s.rise_xy - tip[:2])) > 2.0:
+                    s.rise_xy = tip[:2].copy()
+                xy = s.rise_xy
             # else: it rises no further (a rig's reach): across from as high as it goes
         else:
-            s.rise = (math.inf, t)
+            s.rise, s.rise_xy = (math.inf, t), None
     elif isinstance(track, Dwell) and track.top:  # at the floor where the blood runs
         z = floor_z
     elif sucking and s_now is not None:
@@ -160,4 +178,5 @@ def command(s: LiveStrategy, dt_s: float) -> tuple[np.ndarray | None, bool]:
             track.t0_s = t
         track.ticks += 1
         track.on_ticks += int(pump)
+    s.last_xy = np.asarray(xy, float).copy()
     return np.r_[xy, z], bool(pump)

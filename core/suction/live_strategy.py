@@ -86,6 +86,8 @@ class LiveStrategy:
         self.shallow_basins: set[int] = set()  # catchments left with only a film (not gone back to unless it bleeds)
         self.blood_near, self.last_pulse_s = False, -math.inf
         self.rise = (math.inf, 0.0)  # travelling up to a dwell: the highest tip z yet (mm) and when (s)
+        self.rise_xy: np.ndarray | None = None  # ... and the (x, y) it rises at
+        self.last_xy: np.ndarray | None = None  # the last target's (x, y): where it holds without a track
         self.t = 0.0
         self.tip: np.ndarray | None = None
         self.frame_rgb: np.ndarray = np.zeros((mon.frame_size[1], mon.frame_size[0], 3), np.uint8)  # the last observed
@@ -125,10 +127,10 @@ class LiveStrategy:
         share = float(seen[ring].mean()) if ring.any() else 0.0
         return area_mm2(self.monitor, seen & mine & ~disk) + share * area_mm2(self.monitor, disk & mine)
 
-    def foot_cells(self, xy: np.ndarray) -> np.ndarray:
-        """The tissue-map cells under the nozzle's opening at ``xy``."""
+    def foot_cells(self, xy: np.ndarray, pad_mm: float = 0.0) -> np.ndarray:
+        """The tissue-map cells under the nozzle's opening at ``xy`` (its radius widened by ``pad_mm``)."""
         d2 = (self.xs_c[None, :] - xy[0]) ** 2 + (self.ys_c[:, None] - xy[1]) ** 2
-        m = d2 <= (0.5 * self.cfg.footprint_mm) ** 2
+        m = d2 <= (0.5 * self.cfg.footprint_mm + pad_mm) ** 2
         return np.asarray(m if m.any() else d2 <= d2.min() + 1e-9)
 
     def film_stalled(self, dwell: Dwell, mine_mm2: float) -> bool:
