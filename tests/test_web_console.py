@@ -363,7 +363,7 @@ def test_uncalibrated_image_cannot_start_suction_and_says_why(operator, shots):
     )
     assert "not calibrated" in page.text_content("#calib-status")
     pick_region(page, scene.mask_gt)  # a pixel-only preview is allowed
-    page.check('input[name="suction-strategy"][value="path"]')  # (live drain, the default, needs no plan)
+    page.select_option("#suction-strategy", "path")  # (live drain, the default, needs no plan)
     assert page.is_disabled("#btn-suction-start")
     why = page.text_content("#suction-why")
     assert "calibrate this image first" in why and "4" in why
@@ -380,7 +380,7 @@ def test_uncalibrated_image_cannot_start_suction_and_says_why(operator, shots):
     assert page.text_content("#st-area") == "—"
     assert "load or capture an image" in page.text_content("#suction-why")
     shots(page, "failed-upload")
-    page.check('input[name="suction-strategy"][value="live"]')
+    page.select_option("#suction-strategy", "live")
     assert page.text_content("#suction-why") == ""  # live drain plans nothing on the image
     # the server's limits reach the operator with units and what to do
     # (the server's own refusals, from the code that writes them, so a change of wording shows here)
@@ -450,7 +450,7 @@ def test_capture_sim_camera_plan_start_suction_charts_then_escape(operator, cons
     shots(page, "captured")
     pick_region(page, blood_mask_of_shown_image(page, console))
     shots(page, "captured-plan")
-    page.check('input[name="suction-strategy"][value="path"]')
+    page.select_option("#suction-strategy", "path")
     assert page.is_enabled("#btn-suction-start"), page.text_content("#suction-why")
     page.click("#btn-suction-start")
     wait_state(page, "RUNNING", 10000)

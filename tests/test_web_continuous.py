@@ -17,7 +17,7 @@ def test_the_continuous_checkbox_and_the_replan_count_replace_the_proposal(brows
     label = page.locator("label:has(#suction-continuous)")
     assert label.inner_text().strip() == "keep watching"  # live drain, the default strategy
     assert "drain new bleeding until the time limit" in label.get_attribute("title")
-    page.check('input[name="suction-strategy"][value="path"]')
+    page.select_option("#suction-strategy", "path")
     assert label.inner_text().strip() == "continuous"
     assert "re-plan on the live view and go on until the field is clear" in label.get_attribute("title")
     r = page.evaluate("""async () => {

@@ -52,7 +52,7 @@ def test_live_drain_from_the_page_drains_the_pool_shows_decisions_and_summary_th
     full = _area(page)
     assert full is not None and full > 500
     # live drain is the default; it needs no image nor plan
-    assert page.is_checked('input[name="suction-strategy"][value="live"]')
+    assert page.input_value("#suction-strategy") == "live"
     assert page.evaluate("window.vertip.suction.planId") is None
     assert page.is_enabled("#btn-suction-start"), page.text_content("#suction-why")
     page.fill("#live-tmax", "45")

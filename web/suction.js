@@ -241,7 +241,7 @@ export function initSuction(app) {
   // ---- run -----------------------------------------------------------------------------
   // "live" (the default): the server's drain strategy decides on the live measurement, no plan;
   // "path": the plan above
-  const strategy = () => (document.querySelector('input[name="suction-strategy"]:checked') || {}).value || "live";
+  const strategy = () => $("suction-strategy").value || "live";
   const CONTINUOUS = {
     live: ["keep watching",
       "once the field is measured clear, keep watching and drain new bleeding until the time limit; abort or pause ends it"],
@@ -255,7 +255,7 @@ export function initSuction(app) {
     $("suction-continuous-label").title = CONTINUOUS[st][1];  // (short on the bar: it holds the main action)
     gates();
   }
-  for (const r of document.querySelectorAll('input[name="suction-strategy"]')) r.addEventListener("change", showStrategy);
+  $("suction-strategy").addEventListener("change", showStrategy);
 
   $("btn-suction-start").addEventListener("click", async () => {
     const st = strategy();
