@@ -14,7 +14,12 @@ def test_the_continuous_checkbox_and_the_replan_count_replace_the_proposal(brows
     page.goto(console.url, wait_until="domcontentloaded")
     box = page.locator("#suction-continuous")
     assert box.get_attribute("type") == "checkbox" and not box.is_checked()
-    assert "Continuous (re-plan until clear)" in page.locator("label:has(#suction-continuous)").inner_text()
+    label = page.locator("label:has(#suction-continuous)")
+    assert label.inner_text().strip() == "keep watching"  # live drain, the default strategy
+    assert "drain new bleeding until the time limit" in label.get_attribute("title")
+    page.select_option("#suction-strategy", "path")
+    assert label.inner_text().strip() == "continuous"
+    assert "re-plan on the live view and go on until the field is clear" in label.get_attribute("title")
     r = page.evaluate("""async () => {
       const { mountSuctionLive } = await import("/static/suction_live.js");
       const root = document.createElement("div");
