@@ -1,6 +1,7 @@
 """Suction endpoints: upload limits and bad files, calibration, plan, level-following start (simulator)."""
 
 import asyncio
+import time
 
 import cv2
 import numpy as np
@@ -100,7 +101,10 @@ def test_simulated_capture_plan_and_suction_run(tmp_path):
             assert r.status_code == 201, r.text
             rid = r.json()["run_id"]
             pump_seen = False
-            for _ in range(300):
+            # a wall-clock bound, not a poll count: the 16 s path plus approach ran past 300 polls
+            # on a loaded CI machine (the loop's real time stretches there, the run does not fail)
+            deadline = time.monotonic() + 90.0
+            while time.monotonic() < deadline:
                 info = (await c.get(f"/api/runs/{rid}")).json()
                 pump_seen |= bool((await c.get("/api/status")).json()["pump_on"])
                 if info["state"] != "running":
