@@ -242,7 +242,7 @@ def _warm_imports(geometry: Any) -> None:
 
     # the verticalised IK's first call imports numpy.polynomial and fits its seed (~0.2 s holding
     # the GIL): inside the first run request it stalled every viewer's telemetry by ~90 ms
-    ik_vertical(geometry, np.zeros((1, 3)) + (0.0, 0.0, geometry.work_plane_z_mm), project=True)
+    ik_vertical(geometry, np.array([[0.0, 0.0, geometry.work_plane_z_mm]]), project=True)
 
 
 def _background_thread() -> None:

@@ -14,7 +14,7 @@ from ..fastkin import TwoSegmentFK
 from ..ik import PointIK
 from ..types import Command, TipState
 from .config import ControllerConfig
-from .model import ChordInverse, OnlineModel, clamp_command, measured_config, psi_to_u, u_to_psi
+from .model import ChordInverse, OnlineModel, clamp_command, measured_config, psi_to_u, psi_to_u_floats, u_to_psi
 
 
 @dataclass(frozen=True)
@@ -153,11 +153,11 @@ class TipController:
             raise InvalidInputError(f"dt_s must be finite >= 0 and now_s finite, got {dt_s!r}, {now_s!r}")
         vel = None if ref_vel_mm_s is None else _finite_list(ref_vel_mm_s, 3)
         psi_d, h_d = self._ff(ref)
-        u_d = _u(psi_d)
+        u_d = psi_to_u_floats(psi_d)
         lead = c.lead_at(dt_s)
         if lead > 0 and vel is not None and any(vel):
             psi_a, h_ff = self._ff([r + v * lead for r, v in zip(ref, vel, strict=True)])
-            u_ff = _u(psi_a)
+            u_ff = psi_to_u_floats(psi_a)
         else:
             u_ff, h_ff = u_d, h_d
         # the reference's preview by the lag (the lag-inverted command leads it by about that much):
@@ -352,9 +352,3 @@ def _finite_list(x: ArrayLike, n: int) -> list[float] | None:
         return None
     v = [float(a) for a in v]
     return v if all(map(math.isfinite, v)) else None
-
-
-def _u(psi: list[float]) -> list[float]:
-    """psi_to_u for one (theta1, phi1, theta2, phi2) list."""
-    th1, ph1, th2, ph2 = psi
-    return [th1 * math.cos(ph1), th1 * math.sin(ph1), th2 * math.cos(ph2), th2 * math.sin(ph2)]

@@ -11,20 +11,25 @@ from numpy.typing import ArrayLike
 
 from ..config import RobotGeometry
 from ..errors import InvalidInputError
+from ..fastkin import TwoSegmentFK
 from ..ik import wrap_angle
 from ..kinematics import cables_from_config, config_from_cables, segment_config_from_position, segment_rotation
 from ..types import Command
 
 
+def psi_to_u_floats(psi: list[float]) -> list[float]:
+    """``psi_to_u`` of one configuration as plain floats (the tick's form); ValueError on an infinite phi."""
+    out: list[float] = []
+    for i in range(0, len(psi) - 1, 2):
+        out += (psi[i] * math.cos(psi[i + 1]), psi[i] * math.sin(psi[i + 1]))
+    return out
+
+
 def psi_to_u(psi: np.ndarray) -> np.ndarray:
     """(..., 2n) per-segment (theta, phi) rad -> u = (theta cos phi, theta sin phi) rad (continuous where phi wraps)."""
     if type(psi) is np.ndarray and psi.ndim == 1:  # the tick's case: floats beat four strided ufuncs 3x
-        v = psi.tolist()
-        out: list[float] = []
         try:
-            for i in range(0, len(v) - 1, 2):
-                out += (v[i] * math.cos(v[i + 1]), v[i] * math.sin(v[i + 1]))
-            return np.array(out)
+            return np.array(psi_to_u_floats(psi.tolist()))
         except ValueError:  # cos(inf): numpy's NaN below, as before
             pass
     psi = np.asarray(psi, float)
@@ -49,31 +54,25 @@ def u_to_psi(u: np.ndarray) -> np.ndarray:
     return psi
 
 
-_BASES: dict[int, tuple[RobotGeometry, np.ndarray]] = {}
+_BASES: dict[int, tuple[RobotGeometry, np.ndarray, tuple[tuple[float, ...], ...]]] = {}
 
 
-def _basis(geometry: RobotGeometry) -> np.ndarray:
-    """geometry.actuation_basis(), computed once per geometry object (the tick's clamp needs it)."""
+def _basis_entry(geometry: RobotGeometry) -> tuple[RobotGeometry, np.ndarray, tuple[tuple[float, ...], ...]]:
+    """(geometry, actuation_basis(), its rows as floats), computed once per geometry object (the
+    tick's clamp needs it)."""
     hit = _BASES.get(id(geometry))
     if hit is None or hit[0] is not geometry:
         if len(_BASES) > 64:
             _BASES.clear()
-        hit = (geometry, geometry.actuation_basis())
+        b = geometry.actuation_basis()
+        hit = (geometry, b, tuple(tuple(float(x) for x in row) for row in b))
         _BASES[id(geometry)] = hit
-    return hit[1]
+    return hit
 
 
-_ROWS: dict[int, tuple[RobotGeometry, tuple[tuple[float, ...], ...]]] = {}
-
-
-def _basis_rows(geometry: RobotGeometry) -> tuple[tuple[float, ...], ...]:
-    hit = _ROWS.get(id(geometry))
-    if hit is None or hit[0] is not geometry:
-        if len(_ROWS) > 64:
-            _ROWS.clear()
-        hit = (geometry, tuple(tuple(float(x) for x in row) for row in _basis(geometry)))
-        _ROWS[id(geometry)] = hit
-    return hit[1]
+def _basis(geometry: RobotGeometry) -> np.ndarray:
+    """geometry.actuation_basis(), cached (see ``_basis_entry``)."""
+    return _basis_entry(geometry)[1]
 
 
 def _clamp_floats(
@@ -104,7 +103,7 @@ def _clamp_floats(
         v[i], v[i + 1] = th, ph
         u += (th * math.cos(ph), th * math.sin(ph))
     travel = geometry.cable_travel_mm
-    q = [-sum(b * x for b, x in zip(row, u, strict=True)) for row in _basis_rows(geometry)]
+    q = [-sum(b * x for b, x in zip(row, u, strict=True)) for row in _basis_entry(geometry)[2]]
     if any(abs(x) > travel for x in q):
         return None
     if h < geometry.slide_min_mm or h > geometry.slide_max_mm:
@@ -195,13 +194,13 @@ def measured_config(
         base_z = geometry.rcm_to_base_mm + float(h_mm)
         th1_f = float(fix(2.0 * math.atan2(math.hypot(x1, y1), z1 - base_z)))
         ph1_f = math.atan2(y1, x1)
-        ct, st, cp, sp = math.cos(th1_f), math.sin(th1_f), math.cos(ph1_f), math.sin(ph1_f)
-        dx, dy, dz = x2 - x1, y2 - y1, z2 - z1
-        # R1^T d with R1 = Rz(phi) Ry(theta) Rz(-phi) (kinematics.segment_rotation)
-        c = cp * sp * (ct - 1)
-        px = (cp * cp * ct + sp * sp) * dx + c * dy - cp * st * dz
-        py = c * dx + (sp * sp * ct + cp * cp) * dy - sp * st * dz
-        pz = cp * st * dx + sp * st * dy + ct * dz
+        r00, r01, r02, r11, r12, r20, r21, r22 = TwoSegmentFK._rotation(
+            math.cos(ph1_f), math.sin(ph1_f), math.cos(th1_f), math.sin(th1_f)
+        )
+        dx, dy, dz = x2 - x1, y2 - y1, z2 - z1  # in segment 1's tip frame: R1^T d (R1 symmetric off z: r10 = r01)
+        px = r00 * dx + r01 * dy + r20 * dz
+        py = r01 * dx + r11 * dy + r21 * dz
+        pz = r02 * dx + r12 * dy + r22 * dz
         return np.array([th1_f, ph1_f, float(fix(2.0 * math.atan2(math.hypot(px, py), pz))), math.atan2(py, px)])
     base = np.array([0.0, 0.0, geometry.rcm_to_base_mm + h_mm])
     p1 = seg_tips_mm[0] - base
